@@ -1,0 +1,32 @@
+"""jaxmb: an autodiff-based constraint engine for multibody kinematics, in JAX.
+
+Write the constraint equations C(q, t) of a mechanism as one pure JAX function; jaxmb derives
+every term of kinematic analysis from it and solves positions with a jit-compiled, vmappable
+Newton-Raphson over batches of initial guesses.
+"""
+
+from . import models as models
+from . import rotations as rotations
+from .constraints import Constraints as Constraints
+from .constraints import degrees_of_freedom as degrees_of_freedom
+from .newton import Solution as Solution
+from .newton import Status as Status
+from .newton import default_tolerances as default_tolerances
+from .newton import solve as solve
+from .newton import solve_batch as solve_batch
+from .newton import unique_solutions as unique_solutions
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Constraints",
+    "Solution",
+    "Status",
+    "default_tolerances",
+    "degrees_of_freedom",
+    "models",
+    "rotations",
+    "solve",
+    "solve_batch",
+    "unique_solutions",
+]

@@ -1,0 +1,23 @@
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from ..constraints import Constraints
+
+
+class Model(NamedTuple):
+    """A ready mechanism.
+
+    Attributes:
+      constraints: the :class:`jaxmb.Constraints` of C(q, t, params).
+      q0: an initial guess, shape ``(n,)`` (NumPy float64).
+      coordinate_names: names of the coordinates of q, in order.
+      params: the parameter pytree to pass as ``params=`` (``None`` when ``fn(q, t)``).
+      description: one line on the geometry.
+    """
+
+    constraints: Constraints
+    q0: Any
+    coordinate_names: tuple[str, ...]
+    params: Any = None
+    description: str = ""

@@ -1,0 +1,1 @@
+"""Rotations (placeholder; being written)."""
