@@ -116,17 +116,31 @@ def default_tolerances(dtype) -> tuple[float, float]:
 # linear algebra of one Newton step
 
 
+def _safe_reciprocal(x):
+    nonzero = x > 0
+    return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
+
+
 def _step_square(J, r):
-    """Solve J dq = -r by LU with partial pivoting; flag a numerically singular J."""
+    """Solve J dq = -r by LU with partial pivoting; flag a numerically singular J.
+
+    Rows and columns are first scaled to unit max-norm, so the singularity test does not depend
+    on the units of the equations or of the coordinates (a badly scaled but regular Jacobian is
+    not reported singular). A zero row or column is singular by definition.
+    """
     n = J.shape[0]
     eps = jnp.finfo(J.dtype).eps
-    lu, piv = jax.scipy.linalg.lu_factor(J)
+    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
+    Jr = J * row[:, None]
+    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
+    Js = Jr * col[None, :]
+    lu, piv = jax.scipy.linalg.lu_factor(Js)
     pivots = jnp.abs(jnp.diagonal(lu))
-    jnorm = jnp.max(jnp.sum(jnp.abs(J), axis=1))
-    singular = ~(jnp.min(pivots) > n * eps * jnorm)
+    singular = ~(jnp.min(pivots) > n * eps)
     # Keep the solve well defined on singular matrices so no inf/NaN leaks into other lanes.
     safe_lu = jnp.where(singular, jnp.eye(n, dtype=J.dtype), lu)
-    dq = jax.scipy.linalg.lu_solve((safe_lu, piv), -r)
+    y = jax.scipy.linalg.lu_solve((safe_lu, piv), -r * row)
+    dq = y * col
     return jnp.where(singular, jnp.zeros_like(dq), dq), singular
 
 
@@ -157,14 +171,6 @@ def _newton_step(J, r, tol):
     return _step_lstsq(J, r, tol)
 
 
-def _lstsq_solve(J, y):
-    """pinv(J) y, used for the tangent of non-square systems."""
-    m, n = J.shape
-    if m == n:
-        return jnp.linalg.solve(J, y)
-    return jnp.linalg.lstsq(J, y)[0]
-
-
 # --------------------------------------------------------------------------------------------
 # the kernel
 
@@ -187,7 +193,39 @@ def _init_state(q0):
                   jnp.full((), jnp.inf, q0.dtype), zero)
 
 
-def _newton_body(f, atol, rtol, max_iter, state: _State) -> _State:
+_ARMIJO = 1e-4  # sufficient-decrease constant of the line search
+_MAX_HALVINGS = 12  # smallest step fraction 2**-12
+
+
+def _backtrack(f, q, r, dq):
+    """Damped update q + alpha dq, halving alpha until ||C||^2 decreases enough (Armijo).
+
+    Along a Newton direction the slope of ||C||^2 / 2 is -||C||^2, so alpha is accepted when
+    ||C(q + alpha dq)||^2 <= (1 - 2 c alpha) ||C(q)||^2. A non-finite trial counts as a failure.
+    When no fraction down to 2**-12 is accepted, the smallest one is taken.
+    """
+    f0 = jnp.sum(r * r)
+
+    def merit(alpha):
+        rt = f(q + alpha * dq)
+        v = jnp.sum(rt * rt)
+        return jnp.where(jnp.isfinite(v), v, jnp.inf)
+
+    def cond(carry):
+        alpha, value, i = carry
+        return (value > (1.0 - 2.0 * _ARMIJO * alpha) * f0) & (i < _MAX_HALVINGS)
+
+    def body(carry):
+        alpha, _, i = carry
+        alpha = alpha * 0.5
+        return alpha, merit(alpha), i + 1
+
+    one = jnp.ones((), q.dtype)
+    alpha, _, _ = jax.lax.while_loop(cond, body, (one, merit(one), jnp.zeros((), jnp.int32)))
+    return q + alpha * dq
+
+
+def _newton_body(f, atol, rtol, max_iter, damped, state: _State) -> _State:
     """One Newton iteration: evaluate at q_k, decide whether to stop, otherwise update."""
     q = state.q
     r = f(q)
@@ -200,7 +238,10 @@ def _newton_body(f, atol, rtol, max_iter, state: _State) -> _State:
     out_of_iters = state.k >= max_iter
 
     dq, singular = _newton_step(J, jnp.where(finite, r, 0.0), tol)
-    q_new = q + dq
+    if damped:
+        q_new = _backtrack(f, q, r, dq)
+    else:
+        q_new = q + dq
     step_ok = jnp.all(jnp.isfinite(q_new))
 
     status = jnp.where(
@@ -220,35 +261,49 @@ def _newton_body(f, atol, rtol, max_iter, state: _State) -> _State:
     )
 
 
-def _newton_loop(f, q0, atol, rtol, max_iter):
-    body = functools.partial(_newton_body, f, atol, rtol, max_iter)
+def _newton_loop(f, q0, atol, rtol, max_iter, damped=False):
+    body = functools.partial(_newton_body, f, atol, rtol, max_iter, damped)
     state = jax.lax.while_loop(lambda s: s.status == _RUNNING, body, _init_state(q0))
     return state
 
 
-def _solve_core(cons: Constraints, q0, t, params, atol, rtol, max_iter):
-    """Newton solve of one guess with implicit differentiation through custom_root."""
-    n = q0.shape[0]
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _implicit(cons: Constraints, q_star, t, params):
+    """Identity on a solved ``q_star`` that carries the implicit-function-theorem tangent.
+
+    With C(q*(t, p), t, p) = 0, the tangent is dq* = -pinv(C_q) (C_t dt + C_p dp): one linear
+    solve with the Jacobian at the solution (LU for square systems, least squares otherwise),
+    linear in (dt, dp), so reverse mode (``jax.grad``) works too.
+    """
+    return q_star
+
+
+@_implicit.defjvp
+def _implicit_jvp(cons, primals, tangents):
+    q_star, t, params = primals
+    _, t_dot, params_dot = tangents
+    q_star = jax.lax.stop_gradient(q_star)
+
+    def c_of(t_, p_):
+        return cons._call(q_star, t_, p_)
+
+    _, rhs = jax.jvp(c_of, (t, params), (t_dot, params_dot))
+    J = jax.jacfwd(lambda q: cons._call(q, t, params))(q_star)
+    m, n = J.shape
+    dq = jnp.linalg.solve(J, -rhs) if m == n else -(jnp.linalg.pinv(J) @ rhs)
+    return q_star, dq
+
+
+def _solve_core(cons: Constraints, q0, t, params, atol, rtol, max_iter, damped=False):
+    """Newton solve of one guess; the returned q is differentiable by :func:`_implicit`."""
+    q0, t_, params_ = jax.lax.stop_gradient((q0, t, params))
 
     def f(q):
-        return cons._call(q, t, params)
+        return cons._call(q, t_, params_)
 
-    def solver(f_, q_init):
-        st = _newton_loop(f_, q_init, atol, rtol, max_iter)
-        # custom_root (jax 0.10) mis-handles integer aux outputs under differentiation, so
-        # the integer fields travel as floats (exact for these small counts) and are cast back.
-        dt = q_init.dtype
-        return st.q, (st.status.astype(dt), st.k.astype(dt), st.residual_norm, st.step_norm)
-
-    def tangent_solve(g, y):
-        J = jax.jacfwd(g)(jnp.zeros((n,), q0.dtype))
-        return _lstsq_solve(J, y)
-
-    q, (status, k, rnorm, snorm) = jax.lax.custom_root(f, q0, solver, tangent_solve,
-                                                       has_aux=True)
-    status = jax.lax.stop_gradient(status).astype(jnp.int32)
-    k = jax.lax.stop_gradient(k).astype(jnp.int32)
-    return Solution(q, status, k, jax.lax.stop_gradient(rnorm), jax.lax.stop_gradient(snorm))
+    st = _newton_loop(f, q0, atol, rtol, max_iter, damped)
+    q = _implicit(cons, st.q, t, params)
+    return Solution(q, st.status, st.k, st.residual_norm, st.step_norm)
 
 
 def _resolve_tolerances(dtype, atol, rtol):
@@ -258,18 +313,20 @@ def _resolve_tolerances(dtype, atol, rtol):
     return jnp.asarray(atol, dtype), jnp.asarray(rtol, dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "max_iter"))
-def _solve_jit(cons, q0, t, params, atol, rtol, max_iter):
+@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped"))
+def _solve_jit(cons, q0, t, params, atol, rtol, max_iter, damped):
     atol, rtol = _resolve_tolerances(q0.dtype, atol, rtol)
-    return _solve_core(cons, q0, t, params, atol, rtol, max_iter)
+    return _solve_core(cons, q0, t, params, atol, rtol, max_iter, damped)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "max_iter"))
-def _solve_batch_jit(cons, q0s, t, params, atol, rtol, max_iter):
+@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped"))
+def _solve_batch_jit(cons, q0s, t, params, atol, rtol, max_iter, damped):
     atol, rtol = _resolve_tolerances(q0s.dtype, atol, rtol)
-    core = functools.partial(_solve_core, cons)
-    return jax.vmap(core, in_axes=(0, None, None, None, None, None))(
-        q0s, t, params, atol, rtol, max_iter)
+
+    def one(q0):
+        return _solve_core(cons, q0, t, params, atol, rtol, max_iter, damped)
+
+    return jax.vmap(one)(q0s)
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,6 +350,13 @@ def _check_max_iter(max_iter):
     return int(max_iter)
 
 
+def _check_tolerances(atol, rtol):
+    for name, v in (("atol", atol), ("rtol", rtol)):
+        if v is not None and isinstance(v, (int, float, np.floating, np.integer)) and not v >= 0:
+            raise ValueError(f"{name} must be a number >= 0 or None, got {v!r}")
+    return atol, rtol
+
+
 def _time_array(t, dtype):
     t = jnp.asarray(t)
     if t.ndim != 0:
@@ -300,7 +364,8 @@ def _time_array(t, dtype):
     return t.astype(dtype)
 
 
-def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50):
+def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,
+          damped: bool = False):
     """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one initial guess.
 
     Args:
@@ -311,6 +376,9 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter:
       atol, rtol: stop when ``max|C| <= atol + rtol * ||C_q||_inf * max(1, ||q||_inf)``.
         ``None`` uses :func:`default_tolerances` of q0's dtype.
       max_iter: maximum number of Newton updates.
+      damped: backtrack each step on ||C||^2 (Armijo halving, at most 12 halvings). Rescues
+        guesses where plain Newton cycles or overshoots (near toggle positions, or across the
+        poles of tan); costs extra evaluations of C per iteration. Off by default.
 
     Returns:
       :class:`Solution`. Square systems (m = n) take LU steps; m > n takes least-squares
@@ -323,11 +391,13 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter:
     cons = as_constraints(fn_or_cons)
     q0 = _prepare(q0, batched=False)
     max_iter = _check_max_iter(max_iter)
-    return _solve_jit(cons, q0, _time_array(t, q0.dtype), params, atol, rtol, max_iter)
+    atol, rtol = _check_tolerances(atol, rtol)
+    return _solve_jit(cons, q0, _time_array(t, q0.dtype), params, atol, rtol, max_iter,
+                      bool(damped))
 
 
 def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
-                max_iter: int = 50):
+                max_iter: int = 50, damped: bool = False):
     """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
 
     ``t`` and ``params`` are shared by all guesses (``jax.vmap`` :func:`solve` to batch them
@@ -337,7 +407,9 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     cons = as_constraints(fn_or_cons)
     q0s = _prepare(q0s, batched=True)
     max_iter = _check_max_iter(max_iter)
-    return _solve_batch_jit(cons, q0s, _time_array(t, q0s.dtype), params, atol, rtol, max_iter)
+    atol, rtol = _check_tolerances(atol, rtol)
+    return _solve_batch_jit(cons, q0s, _time_array(t, q0s.dtype), params, atol, rtol, max_iter,
+                            bool(damped))
 
 
 def unique_solutions(sols: Solution, tol: float = 1e-6, angles=None):

@@ -8,7 +8,21 @@ names of its coordinates (in order) and its parameters::
 """
 
 from ._model import Model as Model
+from ._planar import four_bar as four_bar
+from ._planar import four_bar_closed_form as four_bar_closed_form
+from ._planar import slider_crank as slider_crank
+from ._planar import slider_crank_closed_form as slider_crank_closed_form
 from ._seed import seed_task3 as seed_task3
+from ._seed import seed_task3_closed_form as seed_task3_closed_form
 from ._seed import seed_task4 as seed_task4
 
-__all__ = ["Model", "seed_task3", "seed_task4"]
+__all__ = [
+    "Model",
+    "four_bar",
+    "four_bar_closed_form",
+    "seed_task3",
+    "seed_task3_closed_form",
+    "seed_task4",
+    "slider_crank",
+    "slider_crank_closed_form",
+]

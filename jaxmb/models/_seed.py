@@ -58,3 +58,30 @@ def seed_task4(c: float = 3.0, h: float = 4.0) -> Model:
     return Model(_TASK4, np.array([4.0, np.pi / 4]), ("r", "phi"),
                  {"c": float(c), "h": float(h)},
                  "seed task 4: range r and elevation phi of the point (c, h)")
+
+
+def seed_task3_closed_form(q, q_dot, q_ddot, t):
+    """The seed report's hand-derived C_dot and C_ddot of task 3, with ERRATA.md's correction.
+
+    Row 2 of C_ddot is the corrected form (the report prints a stray parenthesis there).
+    NumPy, float64; a reference to compare the autodiff terms with, not used by the engine.
+    Returns ``(C_dot, C_ddot)``, each of shape (3,).
+    """
+    x, y, z, p1, p2, p3 = np.asarray(q, dtype=np.float64)
+    xd, yd, zd, p1d, p2d, p3d = np.asarray(q_dot, dtype=np.float64)
+    xdd, ydd, zdd, p1dd, p2dd, p3dd = np.asarray(q_ddot, dtype=np.float64)
+    c_dot = np.array([
+        yd + 2 * xd * x + p1d * np.cos(p1) + zd / (2 * np.sqrt(z)),
+        3 * t**2 + xd * (y + z) + zd * x + yd * (x + np.sin(p3)) + p3d * y * np.cos(p3),
+        p2d * np.cos(p2) + 3 * xd * np.sqrt(x) / 2 + 1,
+    ])
+    c_ddot = np.array([
+        ydd - p1d**2 * np.sin(p1) + 2 * xdd * x + p1dd * np.cos(p1) + zdd / (2 * np.sqrt(z))
+        + 2 * xd**2 - zd**2 / (4 * z**1.5),
+        6 * t + x * (ydd + zdd) + xdd * (y + z) + ydd * np.sin(p3)
+        + y * (p3dd * np.cos(p3) - p3d**2 * np.sin(p3)) + 2 * yd * p3d * np.cos(p3)
+        + 2 * xd * yd + 2 * xd * zd,
+        p2dd * np.cos(p2) - p2d**2 * np.sin(p2) + 3 * xdd * np.sqrt(x) / 2
+        + 3 * xd**2 / (4 * np.sqrt(x)),
+    ])
+    return c_dot, c_ddot
