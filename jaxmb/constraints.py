@@ -6,50 +6,122 @@ A user writes the constraint equations of a mechanism once, as a pure JAX functi
 
 with ``q`` of shape ``(n,)``, ``t`` a scalar and ``params`` any pytree, returning shape ``(m,)``.
 :class:`Constraints` derives every term of position, velocity and acceleration analysis from it
-with forward-mode automatic differentiation (``jax.jvp`` / ``jax.jacfwd``): the results are exact
-to rounding, and the second-order terms are directional derivatives, so no ``m x n x n`` Hessian
-is ever built.
+by automatic differentiation: the results are exact to rounding, and the second-order terms are
+directional derivatives (a ``jvp`` of a ``jvp``), so no ``m x n x n`` Hessian is ever built.
 
 Convention: when ``params`` is ``None`` the function is called as ``fn(q, t)``; otherwise as
 ``fn(q, t, params)``.
+
+Structural mistakes (``q`` not 1-D, ``fn`` returning a scalar or a 2-D array, ``fn`` taking the
+wrong number of arguments) raise ``ValueError``/``TypeError`` when the function is traced, so
+they surface under ``jit`` and ``vmap`` too. Problems with values (a NaN at some ``q``) never
+raise under ``jit``; :meth:`Constraints.check` looks for them eagerly.
 """
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["Constraints", "as_constraints", "degrees_of_freedom"]
+__all__ = ["Constraints", "DegreesOfFreedom", "as_constraints", "degrees_of_freedom"]
+
+_JACOBIAN_MODES = ("auto", "fwd", "rev")
+
+# ``jacobian="auto"`` switches C_q and C_qt to reverse mode when m * _REV_FACTOR <= n: reverse
+# mode costs m backward passes, each a few times dearer than one of the n forward passes.
+_REV_FACTOR = 3
 
 
-def _as_float_array(q):
+# ---------------------------------------------------------------------------------------------
+# argument handling (all checks are on shapes, dtypes and signatures, never on traced values)
+
+
+def _as_float_array(q, name="q"):
     q = jnp.asarray(q)
+    if not (jnp.issubdtype(q.dtype, jnp.floating) or jnp.issubdtype(q.dtype, jnp.integer)
+            or q.dtype == jnp.bool_):
+        raise TypeError(f"{name} must be a real floating-point array, got dtype {q.dtype}")
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.result_type(float))
     return q
 
 
+def _coordinates(q):
+    """``q`` as a 1-D floating array; anything else is a structural error."""
+    q = _as_float_array(q)
+    if q.ndim != 1:
+        hint = (" (use jax.vmap to evaluate a batch of configurations)" if q.ndim > 1
+                else " (wrap a single coordinate as jnp.array([x]))")
+        raise ValueError(f"q must be a 1-D array of shape (n,), got shape {q.shape}{hint}")
+    return q
+
+
+def _like_q(v, q, name):
+    """A velocity or acceleration vector: shape (n,) like q, in q's dtype."""
+    v = _as_float_array(v, name)
+    if v.shape != q.shape:
+        raise ValueError(f"{name} must have the shape of q, {q.shape}, got shape {v.shape}")
+    return v.astype(q.dtype)
+
+
 def _time_like(t, q):
     """``t`` as a scalar array of q's dtype, so tangents along t match it."""
-    t = jnp.asarray(t)
+    t = _as_float_array(t, "t")
     if t.ndim != 0:
-        raise ValueError(f"t must be a scalar, got an array of shape {t.shape}")
+        raise ValueError(f"t must be a scalar (shape ()), got an array of shape {t.shape}")
     return t.astype(q.dtype)
+
+
+def _arity(fn):
+    """(fewest, most) positional arguments fn accepts and its required keyword-only names.
+
+    None when Python cannot tell (some builtins and C extensions); then nothing is checked.
+    """
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):
+        return None
+    lo, hi, kwonly = 0, 0, []
+    for p in sig.parameters.values():
+        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD):
+            hi += 1
+            lo += p.default is p.empty
+        elif p.kind is p.VAR_POSITIONAL:
+            hi = math.inf
+        elif p.kind is p.KEYWORD_ONLY and p.default is p.empty:
+            kwonly.append(p.name)
+    return lo, hi, tuple(kwonly), str(sig)
+
+
+def _is_tracer(x):
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 class Constraints:
     """Every derivative term of the constraint equations C(q, t) from one function.
 
     Args:
-      fn: ``fn(q, t)`` or ``fn(q, t, params)`` returning the constraint residuals, shape ``(m,)``.
+      fn: ``fn(q, t)`` or ``fn(q, t, params)`` returning the constraint residuals, shape
+        ``(m,)``, for ``q`` of shape ``(n,)`` and a scalar ``t``.
       name: optional label used in error messages and reprs.
+      jacobian: how C_q and C_qt are formed: ``"fwd"`` (``jax.jacfwd``, n forward passes),
+        ``"rev"`` (``jax.jacrev``, m reverse passes) or ``"auto"`` (the default: reverse mode
+        when ``3 m <= n``, forward otherwise). Use ``"fwd"`` for a fn that reverse mode cannot
+        differentiate (a ``lax.while_loop`` inside, say).
 
     All methods take ``params=None``; when given, it is passed to ``fn`` as the third argument.
     Every method is a pure function of its array arguments and works under ``jax.jit``,
-    ``jax.vmap`` and ``jax.grad`` (with respect to ``q``, ``q_dot``, ``t`` and ``params``).
+    ``jax.vmap`` (over ``q``, ``q_dot``, ``q_ddot``, ``t`` and ``params``) and ``jax.grad``.
+    Methods take one configuration; batch with ``jax.vmap``.
 
     Terms (n coordinates, m constraints):
 
@@ -69,36 +141,113 @@ class Constraints:
     ``acceleration_rhs(q, q_dot, t)``   gamma = -(C_q q_dot)_q q_dot
                                         - 2 C_qt q_dot - C_tt                   (m,)
     ==================================  ======================================  ==========
+
+    The second-order terms are second directional derivatives of C along ``(q_dot, 1)`` (or
+    ``(q_dot, 0)``) in ``(q, t)``, taken with two nested ``jax.jvp``: gamma costs about four
+    evaluations of C whatever n is.
+
+    Example::
+
+        def fn(q, t, params):
+            x, y = q
+            return jnp.stack([x**2 + y**2 - params["r"]**2, y - jnp.sin(t)])
+
+        cons = jaxmb.Constraints(fn).check(q0, 0.0, {"r": 1.0})  # eager sanity check
+        gamma = jax.vmap(cons.acceleration_rhs, (0, 0, None, None))(qs, q_dots, t, params)
     """
 
-    def __init__(self, fn: Callable[..., Any], *, name: str | None = None):
+    def __init__(self, fn: Callable[..., Any], *, name: str | None = None,
+                 jacobian: str = "auto"):
         if isinstance(fn, Constraints):
             fn = fn.fn
         if not callable(fn):
             raise TypeError(f"Constraints expects a callable fn(q, t[, params]), got {type(fn)}")
+        if jacobian not in _JACOBIAN_MODES:
+            raise ValueError(f"jacobian must be one of {_JACOBIAN_MODES}, got {jacobian!r}")
         self.fn = fn
-        self.name = name or getattr(fn, "__name__", "constraints")
+        self.name = name or getattr(fn, "__name__", None) or type(fn).__name__
+        self.jacobian = jacobian
+        self._signature = _arity(fn)
+        if self._signature is not None:
+            lo, hi, kwonly, sig = self._signature
+            if kwonly:
+                raise TypeError(
+                    f"constraint function {self.name}{sig} has required keyword-only "
+                    f"arguments {list(kwonly)}; jaxmb calls fn(q, t) or fn(q, t, params)")
+            if hi < 2 or lo > 3:
+                raise TypeError(
+                    f"constraint function {self.name}{sig} must take (q, t) or "
+                    f"(q, t, params); it takes {_count(lo, hi)} positional arguments")
 
     # Two wrappers of the same function are equal, so jit caches keyed on them are reused
     # when a user passes the same plain function again.
     def __eq__(self, other):
-        return isinstance(other, Constraints) and other.fn is self.fn
+        return (isinstance(other, Constraints) and other.fn is self.fn
+                and other.jacobian == self.jacobian)
 
     def __hash__(self):
-        return hash((Constraints, id(self.fn)))
+        return hash((Constraints, id(self.fn), self.jacobian))
 
     def __repr__(self):
         return f"Constraints({self.name})"
 
     # -- evaluation ---------------------------------------------------------------------------
 
+    def _check_arguments(self, params):
+        if self._signature is None:
+            return
+        lo, hi, _, sig = self._signature
+        given = 2 if params is None else 3
+        if lo <= given <= hi:
+            return
+        if params is None:
+            raise TypeError(
+                f"constraint function {self.name}{sig} needs params (it is called as "
+                f"fn(q, t, params)), but params is None: pass params=...")
+        raise TypeError(
+            f"params were given, but constraint function {self.name}{sig} takes only "
+            f"(q, t): define it as fn(q, t, params), or pass params=None")
+
     def _call(self, q, t, params):
+        """fn(q, t[, params]) as a 1-D floating array, with structural checks (trace time)."""
+        if jnp.ndim(q) != 1:
+            raise ValueError(f"q must be a 1-D array of shape (n,), got shape {jnp.shape(q)}")
+        self._check_arguments(params)
         out = self.fn(q, t) if params is None else self.fn(q, t, params)
-        return jnp.asarray(out)
+        try:
+            out = jnp.asarray(out)
+        except (TypeError, ValueError) as err:
+            raise TypeError(
+                f"constraint function {self.name} must return an array of shape (m,), "
+                f"got {type(out).__name__} that is not an array: {err}") from None
+        if out.ndim != 1:
+            what = "a scalar (shape ())" if out.ndim == 0 else f"an array of shape {out.shape}"
+            hint = ("wrap the equations as jnp.stack([...]) or jnp.atleast_1d(...)"
+                    if out.ndim == 0 else "stack the equations into one vector, e.g. "
+                    "jnp.concatenate([...]) or .reshape(-1)")
+            raise ValueError(
+                f"constraint function {self.name} must return a 1-D array of shape (m,), "
+                f"got {what} for q of shape {q.shape}: {hint}")
+        if not jnp.issubdtype(out.dtype, jnp.floating):
+            raise TypeError(
+                f"constraint function {self.name} must return a real floating-point array, "
+                f"got dtype {out.dtype} (does it depend on q?)")
+        return out
 
     def _bind(self, q, t):
-        q = _as_float_array(q)
+        q = _coordinates(q)
         return q, _time_like(t, q)
+
+    def _num_constraints(self, q, t, params):
+        return jax.eval_shape(lambda q_: self._call(q_, t, params), q).shape[0]
+
+    def _jac(self, f, q, t, params):
+        """Jacobian of f(q) by forward or reverse mode, chosen by the shape of C."""
+        mode = self.jacobian
+        if mode == "auto":
+            m = self._num_constraints(q, t, params)
+            mode = "rev" if m * _REV_FACTOR <= q.shape[0] else "fwd"
+        return (jax.jacrev if mode == "rev" else jax.jacfwd)(f)(q)
 
     def __call__(self, q, t=0.0, params=None):
         """C(q, t): the constraint residuals, shape (m,)."""
@@ -110,7 +259,7 @@ class Constraints:
     def C_q(self, q, t=0.0, params=None):
         """The constraint Jacobian dC/dq, shape (m, n)."""
         q, t = self._bind(q, t)
-        return jax.jacfwd(lambda q_: self._call(q_, t, params))(q)
+        return self._jac(lambda q_: self._call(q_, t, params), q, t, params)
 
     def C_t(self, q, t=0.0, params=None):
         """The explicit time derivative dC/dt at fixed q, shape (m,)."""
@@ -118,13 +267,12 @@ class Constraints:
         return self._dt(q, t, params)
 
     def _dt(self, q, t, params):
-        one = jnp.ones_like(t)
-        return jax.jvp(lambda t_: self._call(q, t_, params), (t,), (one,))[1]
+        return jax.jvp(lambda t_: self._call(q, t_, params), (t,), (jnp.ones_like(t),))[1]
 
     def C_dot(self, q, q_dot, t=0.0, params=None):
-        """Total time derivative C_q q_dot + C_t, shape (m,)."""
+        """Total time derivative C_q q_dot + C_t, shape (m,) (one jvp)."""
         q, t = self._bind(q, t)
-        q_dot = jnp.asarray(q_dot, q.dtype)
+        q_dot = _like_q(q_dot, q, "q_dot")
         return jax.jvp(lambda q_, t_: self._call(q_, t_, params), (q, t),
                        (q_dot, jnp.ones_like(t)))[1]
 
@@ -137,7 +285,7 @@ class Constraints:
     def C_qt(self, q, t=0.0, params=None):
         """Mixed derivative d(C_t)/dq, shape (m, n)."""
         q, t = self._bind(q, t)
-        return jax.jacfwd(lambda q_: self._dt(q_, t, params))(q)
+        return self._jac(lambda q_: self._dt(q_, t, params), q, t, params)
 
     def C_tt(self, q, t=0.0, params=None):
         """Second explicit time derivative d2C/dt2 at fixed q, shape (m,)."""
@@ -145,19 +293,26 @@ class Constraints:
         one = jnp.ones_like(t)
         return jax.jvp(lambda t_: self._dt(q, t_, params), (t,), (one,))[1]
 
-    def _second_directional(self, q, t, params, dq, dt):
-        """d2/ds2 C(q + s dq, t + s dt) at s = 0, by a jvp of a jvp (no Hessian)."""
+    def _second(self, q, t, params, dq, dt, aq=None):
+        """d2/ds2 C(q + s dq + s^2/2 aq, t + s dt) at s = 0, by a jvp of a jvp (no Hessian).
 
-        def first(q_, t_):
-            return jax.jvp(lambda a, b: self._call(a, b, params), (q_, t_), (dq, dt))[1]
+        The inner jvp is the directional derivative g(x, u) = C'(x) u; the outer one moves x
+        along (dq, dt) and u along (aq, 0), giving C''(x)[v, v] + C'(x) a in one pass.
+        """
 
-        return jax.jvp(first, (q, t), (dq, dt))[1]
+        def inner(q_, t_, uq, ut):
+            return jax.jvp(lambda a, b: self._call(a, b, params), (q_, t_), (uq, ut))[1]
+
+        zero = jnp.zeros_like(t)
+        if aq is None:
+            return jax.jvp(lambda q_, t_: inner(q_, t_, dq, dt), (q, t), (dq, dt))[1]
+        return jax.jvp(inner, (q, t, dq, dt), (dq, dt, aq, zero))[1]
 
     def quadratic_velocity_term(self, q, q_dot, t=0.0, params=None):
         """(C_q q_dot)_q q_dot: the second derivative of C along q_dot at fixed t, shape (m,)."""
         q, t = self._bind(q, t)
-        q_dot = jnp.asarray(q_dot, q.dtype)
-        return self._second_directional(q, t, params, q_dot, jnp.zeros_like(t))
+        q_dot = _like_q(q_dot, q, "q_dot")
+        return self._second(q, t, params, q_dot, jnp.zeros_like(t))
 
     def acceleration_rhs(self, q, q_dot, t=0.0, params=None):
         """gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt, shape (m,).
@@ -166,16 +321,109 @@ class Constraints:
         computed with two nested jvps: a few evaluations of C, no Hessian.
         """
         q, t = self._bind(q, t)
-        q_dot = jnp.asarray(q_dot, q.dtype)
-        return -self._second_directional(q, t, params, q_dot, jnp.ones_like(t))
+        q_dot = _like_q(q_dot, q, "q_dot")
+        return -self._second(q, t, params, q_dot, jnp.ones_like(t))
 
     def C_ddot(self, q, q_dot, q_ddot, t=0.0, params=None):
-        """Second total time derivative C_q q_ddot - gamma, shape (m,)."""
+        """Second total time derivative C_q q_ddot - gamma, shape (m,) (one nested jvp)."""
         q, t = self._bind(q, t)
-        q_dot = jnp.asarray(q_dot, q.dtype)
-        q_ddot = jnp.asarray(q_ddot, q.dtype)
-        jq = jax.jvp(lambda q_: self._call(q_, t, params), (q,), (q_ddot,))[1]
-        return jq + self._second_directional(q, t, params, q_dot, jnp.ones_like(t))
+        q_dot = _like_q(q_dot, q, "q_dot")
+        q_ddot = _like_q(q_ddot, q, "q_ddot")
+        return self._second(q, t, params, q_dot, jnp.ones_like(t), q_ddot)
+
+    # -- eager validation ---------------------------------------------------------------------
+
+    def check(self, q, t=0.0, params=None, *, m: int | None = None):
+        """Evaluate C, C_q and C_t at one configuration and raise if anything is wrong.
+
+        Runs eagerly (not under ``jit``), so it can read values: call it once on a model's
+        initial guess. It raises ``ValueError`` naming the offending rows (constraint equations)
+        and columns (coordinates) when
+
+        - ``q``, ``t`` or ``params`` contain NaN or inf;
+        - fn returns a shape other than ``(m,)`` (a scalar, a 2-D array, or, when ``m`` is
+          given, the wrong number of equations);
+        - fn returns a dtype other than q's (an integer or complex result, or float32 from a
+          float64 q, which silently loses precision);
+        - C, C_q or C_t is not finite at q (for instance sqrt(z) at z < 0 gives NaN, and at
+          z = 0 an infinite derivative).
+
+        Structural errors (wrong number of arguments, q not 1-D) raise as they would under
+        ``jit``. Returns ``self``, so ``cons = Constraints(fn).check(q0)`` reads naturally.
+        """
+        if _is_tracer((q, t, params)):
+            raise TypeError(
+                f"{self!r}.check reads values, so it runs eagerly: call it outside jax.jit / "
+                "jax.vmap / jax.grad (under jit, failures show up as a Newton Status instead)")
+        q, t = self._bind(q, t)
+        qv = np.asarray(q)
+        if not np.all(np.isfinite(qv)):
+            raise ValueError(f"{self.name}: q has non-finite entries at coordinates "
+                             f"{_indices(~np.isfinite(qv))}: {qv}")
+        if not np.isfinite(float(t)):
+            raise ValueError(f"{self.name}: t is not finite: {float(t)}")
+        for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+            arr = np.asarray(leaf)
+            if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+                raise ValueError(f"{self.name}: params{jax.tree_util.keystr(path)} is not "
+                                 f"finite: {arr}")
+
+        c = self._call(q, t, params)
+        if m is not None and c.shape != (m,):
+            raise ValueError(f"constraint function {self.name} returned shape {c.shape}, "
+                             f"expected ({m},) ({m} constraint equations)")
+        if c.dtype != q.dtype:
+            raise ValueError(
+                f"constraint function {self.name} returned dtype {c.dtype} for q of dtype "
+                f"{q.dtype}: a constant or cast inside fn changes the precision; build "
+                f"constants with q.dtype (e.g. jnp.asarray(c, q.dtype))")
+        cv = np.asarray(c)
+        bad = ~np.isfinite(cv)
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            vals = ", ".join(f"C[{i}] = {cv[i]}" for i in rows)
+            raise ValueError(
+                f"constraint function {self.name} is not finite at q = {qv}, t = {float(t)}: "
+                f"rows {rows.tolist()} ({vals}); is q inside the domain of C (square roots, "
+                f"logs and fractional powers need non-negative or positive arguments)?")
+
+        def f(q_):
+            return self._call(q_, t, params)
+
+        badJ = ~np.isfinite(np.asarray(jax.jacfwd(f)(q)))
+        if badJ.any():
+            # Forward mode smears an infinite partial over its whole row (inf * 0 = nan in
+            # the other columns' tangents); reverse mode keeps it to the columns it comes from.
+            try:
+                badJ_rev = ~np.isfinite(np.asarray(jax.jacrev(f)(q)))
+            except Exception:  # a fn reverse mode cannot differentiate: keep forward's mask
+                badJ_rev = badJ
+            both = badJ & badJ_rev
+            badJ = np.where(both.any(axis=1, keepdims=True), both, badJ)
+            rows = np.flatnonzero(badJ.any(axis=1))
+            where = "; ".join(f"row {i}: columns {np.flatnonzero(badJ[i]).tolist()}"
+                              for i in rows)
+            raise ValueError(
+                f"the Jacobian C_q of {self.name} is not finite at q = {qv}, t = {float(t)}: "
+                f"{where} (C is finite there, so q is on the boundary of its domain, e.g. "
+                f"sqrt(z) at z = 0, or a derivative blows up); move q inside the domain")
+        ct = np.asarray(self._dt(q, t, params))
+        badt = ~np.isfinite(ct)
+        if badt.any():
+            raise ValueError(
+                f"the time derivative C_t of {self.name} is not finite at t = {float(t)}: "
+                f"rows {np.flatnonzero(badt).tolist()}")
+        return self
+
+
+def _count(lo, hi):
+    if hi == math.inf:
+        return f"at least {lo}"
+    return str(lo) if lo == hi else f"{lo} to {hi}"
+
+
+def _indices(mask):
+    return np.flatnonzero(mask).tolist()
 
 
 def as_constraints(fn_or_cons) -> Constraints:
@@ -185,20 +433,47 @@ def as_constraints(fn_or_cons) -> Constraints:
     return Constraints(fn_or_cons)
 
 
-def degrees_of_freedom(fn_or_cons, q, t=0.0, params=None):
+class DegreesOfFreedom(NamedTuple):
+    """Result of :func:`degrees_of_freedom`; unpacks as ``dof, rank, redundant``."""
+
+    dof: Any
+    """n - rank: how many coordinates stay free once the constraints hold."""
+    rank: Any
+    """numerical rank of C_q."""
+    redundant: Any
+    """m - rank: equations that repeat information of the others."""
+
+
+def degrees_of_freedom(fn_or_cons, q, t=0.0, params=None, *, rtol=None) -> DegreesOfFreedom:
     """Degrees of freedom from the numerical rank of C_q at q.
 
-    Returns ``(dof, rank, redundant)``: ``rank`` of the (m, n) Jacobian by SVD with the
-    threshold ``max(m, n) * eps * sigma_max``, ``dof = n - rank`` and ``redundant = m - rank``
-    (the number of constraint equations that repeat information of the others).
-    Runs eagerly and returns Python ints.
-    """
-    import numpy as np
+    Returns ``DegreesOfFreedom(dof, rank, redundant)`` (a NamedTuple, so
+    ``dof, rank, redundant = degrees_of_freedom(...)`` works): the ``rank`` of the (m, n)
+    Jacobian from its singular values, counting those above ``rtol * sigma_max`` with
+    ``rtol = max(m, n) * eps`` of the dtype by default (float64: about 1e-15 per row; float32:
+    about 1e-7), ``dof = n - rank`` and ``redundant = m - rank``, the number of constraint
+    equations that repeat information of the others (a closed planar loop written with
+    spatial joints, say).
 
+    The rank is local: it is that of C_q at this q. Evaluate it at a consistent (assembled)
+    configuration, not at an arbitrary guess, where a toggle position can lower it.
+
+    Eagerly, returns Python ints and raises ``ValueError`` when C_q is not finite at q. Under
+    ``jit``/``vmap`` it returns int32 arrays (and a rank computed from NaNs is meaningless).
+    """
     cons = as_constraints(fn_or_cons)
-    J = np.asarray(cons.C_q(q, t, params))
+    J = cons.C_q(q, t, params)
     m, n = J.shape
-    s = np.linalg.svd(J, compute_uv=False)
-    tol = max(m, n) * np.finfo(J.dtype).eps * (s[0] if s.size else 0.0)
-    rank = int(np.sum(s > tol))
-    return n - rank, rank, m - rank
+    if rtol is None:
+        rtol = max(m, n) * float(jnp.finfo(J.dtype).eps)
+    if m == 0 or n == 0:
+        rank = jnp.zeros((), jnp.int32)
+    else:
+        s = jnp.linalg.svd(J, compute_uv=False)
+        rank = jnp.sum(s > rtol * s[0]).astype(jnp.int32)
+    if not _is_tracer(J):
+        if not np.all(np.isfinite(np.asarray(J))):
+            raise ValueError(f"C_q of {cons.name} is not finite at q; the rank is undefined "
+                             f"there (run {cons!r}.check(q, t, params) to see which rows)")
+        rank = int(rank)
+    return DegreesOfFreedom(n - rank, rank, m - rank)
