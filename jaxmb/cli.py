@@ -152,7 +152,7 @@ def _batched(jaxmb, batch, seed):
     configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[1])
     print(f"  distinct solutions (phi compared modulo 2 pi, tol 1e-6): {len(counts)}")
     print("          r          phi   guesses")
-    for (r, phi), c in zip(configs[:12], counts[:12]):
+    for (r, phi), c in zip(configs[:12], counts[:12], strict=True):
         print(f"    {r: 9.6f}  {phi: 9.6f}  {c:8,}")
     if len(counts) > 12:
         print(f"    ... and {len(counts) - 12} more, reached by {int(counts[12:].sum()):,} guesses")

@@ -176,7 +176,8 @@ def _newton_step(J, r, tol):
 
 
 class _State(NamedTuple):
-    q: Any
+    q: Any  # current iterate
+    q_prev: Any  # the iterate before it (q0 at the start)
     k: Any
     status: Any
     residual_norm: Any
@@ -189,7 +190,7 @@ def _inf_norm(x):
 
 def _init_state(q0):
     zero = jnp.zeros((), q0.dtype)
-    return _State(q0, jnp.zeros((), jnp.int32), jnp.full((), _RUNNING, jnp.int32),
+    return _State(q0, q0, jnp.zeros((), jnp.int32), jnp.full((), _RUNNING, jnp.int32),
                   jnp.full((), jnp.inf, q0.dtype), zero)
 
 
@@ -252,11 +253,15 @@ def _newton_body(f, atol, rtol, max_iter, damped, state: _State) -> _State:
                                       jnp.where(step_ok, _RUNNING, Status.NONFINITE)))))
     status = status.astype(jnp.int32)
     update = status == _RUNNING
+    # When C or C_q is not finite at q_k, q_k is no use to anyone: hand back q_{k-1}, the last
+    # iterate where both were finite, with its residual norm (inf if q0 itself is bad).
+    back = ~finite
     return _State(
-        q=jnp.where(update, q_new, q),
+        q=jnp.where(update, q_new, jnp.where(back, state.q_prev, q)),
+        q_prev=q,
         k=state.k + update.astype(jnp.int32),
         status=status,
-        residual_norm=jnp.where(finite, rnorm, jnp.asarray(jnp.inf, q.dtype)),
+        residual_norm=jnp.where(finite, rnorm, state.residual_norm),
         step_norm=jnp.where(update, _inf_norm(dq), state.step_norm),
     )
 

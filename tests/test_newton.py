@@ -1,0 +1,300 @@
+"""Newton-Raphson: statuses, batches, non-square systems, dtypes and implicit gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmb
+from jaxmb import Status
+from jaxmb.models import four_bar_closed_form, slider_crank_closed_form
+
+TOL64 = 1e-10  # float64 solutions: a few hundred ulps of O(1) coordinates
+
+
+def cubic(q, t):
+    # x^3 - 2x + 2: real root near -1.7693; Newton from 0 cycles 0 -> 1 -> 0 exactly.
+    return jnp.stack([q[0] ** 3 - 2 * q[0] + 2])
+
+
+CUBIC_ROOT = -1.7692923542386314
+
+
+def sqrt_sys(q, t):
+    # Defined only for q >= 0; root at q = 4.
+    return jnp.stack([jnp.sqrt(q[0]) - 2.0])
+
+
+def _assert_good_unaffected(fn, good, sols_batch, params=None):
+    """Each good guess's batched result equals its own single solve."""
+    for i, q0 in good:
+        single = jaxmb.solve(fn, q0, params=params)
+        assert int(sols_batch.status[i]) == int(single.status)
+        np.testing.assert_array_equal(np.asarray(sols_batch.q[i]), np.asarray(single.q))
+        assert int(sols_batch.iterations[i]) == int(single.iterations)
+
+
+def test_max_iterations_in_a_batch_of_good_guesses():
+    q0s = np.array([[-2.0], [0.0], [-1.5], [-3.0]])  # 0.0 cycles forever
+    sols = jaxmb.solve_batch(cubic, q0s, max_iter=30)
+    status = np.asarray(sols.status)
+    assert status[1] == Status.MAX_ITERATIONS
+    assert int(sols.iterations[1]) == 30
+    assert np.isfinite(np.asarray(sols.q[1])).all()
+    for i in (0, 2, 3):
+        assert status[i] == Status.CONVERGED
+        np.testing.assert_allclose(np.asarray(sols.q[i]), [CUBIC_ROOT], atol=TOL64)
+    _assert_good_unaffected(cubic, [(i, q0s[i]) for i in (0, 2, 3)], sols)
+
+
+def test_nonfinite_q0_and_out_of_domain_guess():
+    q0s = np.array([[3.0], [np.nan], [-1.0], [np.inf], [9.0]])
+    sols = jaxmb.solve_batch(sqrt_sys, q0s)
+    status = np.asarray(sols.status)
+    assert list(status) == [Status.CONVERGED, Status.NONFINITE, Status.NONFINITE,
+                            Status.NONFINITE, Status.CONVERGED]
+    assert not np.asarray(sols.converged)[[1, 2, 3]].any()
+    # the out-of-domain guess keeps its last finite iterate (here q0 itself)
+    assert float(sols.q[2, 0]) == -1.0
+    assert np.isinf(float(sols.residual_norm[2]))
+    np.testing.assert_allclose(np.asarray(sols.q[[0, 4], 0]), [4.0, 4.0], atol=TOL64)
+    _assert_good_unaffected(sqrt_sys, [(0, q0s[0]), (4, q0s[4])], sols)
+
+
+def test_newton_step_into_the_undefined_region_is_nonfinite():
+    sol = jaxmb.solve(sqrt_sys, jnp.array([400.0]))
+    # 400 -> 400 - (20 - 2) * 2 * 20 = -320: outside the domain, so C is NaN there
+    assert int(sol.status) == Status.NONFINITE
+    assert float(sol.q[0]) == 400.0  # the last iterate where C and C_q were finite
+    assert float(sol.residual_norm) == pytest.approx(18.0)
+
+
+def test_singular_jacobian_in_a_batch():
+    m = jaxmb.models.seed_task4()
+    q0s = np.array([[4.0, np.pi / 4], [0.0, 0.5], [-3.0, -2.0]])  # r = 0: C_q row 1 is zero
+    sols = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
+    status = np.asarray(sols.status)
+    assert status[1] == Status.SINGULAR_JACOBIAN
+    np.testing.assert_array_equal(np.asarray(sols.q[1]), q0s[1])
+    assert status[0] == status[2] == Status.CONVERGED
+    _assert_good_unaffected(m.constraints, [(0, q0s[0]), (2, q0s[2])], sols, m.params)
+
+
+def test_badly_scaled_regular_jacobian_is_not_singular():
+    # One equation in micro-units, one in mega-units: regular, only badly scaled.
+    f = lambda q, t: jnp.stack([1e-9 * (q[0] - 1.0), 1e9 * (q[1] - 2.0)])  # noqa: E731
+    sol = jaxmb.solve(f, jnp.zeros(2), atol=0.0)
+    assert int(sol.status) == Status.CONVERGED
+    np.testing.assert_allclose(np.asarray(sol.q), [1.0, 2.0], atol=1e-12)
+
+
+def test_zero_iterations_when_q0_solves():
+    m = jaxmb.models.slider_crank()
+    sol = jaxmb.solve(m.constraints, m.q0, 0.0, m.params)
+    assert int(sol.status) == Status.CONVERGED and int(sol.iterations) == 0
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_dtypes_converge_to_their_own_accuracy(dtype):
+    m = jaxmb.models.seed_task4()
+    sol = jaxmb.solve(m.constraints, jnp.asarray(m.q0, dtype), params=m.params)
+    assert sol.q.dtype == dtype
+    assert sol.residual_norm.dtype == dtype
+    assert int(sol.status) == Status.CONVERGED
+    eps = float(jnp.finfo(dtype).eps)
+    np.testing.assert_allclose(np.asarray(sol.q, np.float64), [5.0, np.arctan(4 / 3)],
+                               rtol=0, atol=100 * eps)
+    atol, rtol = jaxmb.default_tolerances(dtype)
+    assert atol == pytest.approx(10 * eps)
+
+
+def test_float32_batch_converges():
+    m = jaxmb.models.seed_task4()
+    rng = np.random.default_rng(3)
+    q0s = np.column_stack([rng.uniform(1, 10, 500), rng.uniform(0.2, 1.3, 500)]).astype(np.float32)
+    sols = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
+    assert sols.q.dtype == jnp.float32
+    ok = np.asarray(sols.converged)
+    assert ok.mean() > 0.95
+    np.testing.assert_allclose(np.abs(np.asarray(sols.q)[ok, 0]), 5.0, atol=1e-5)
+
+
+def test_four_bar_both_assembly_modes_from_random_guesses():
+    m = jaxmb.models.four_bar()
+    t = 0.4
+    theta = m.params["theta0"] + m.params["omega"] * t
+    lengths = [m.params[k] for k in ("crank", "coupler", "rocker", "ground")]
+    exact = {mode: four_bar_closed_form(theta, *lengths, mode=mode) for mode in ("open", "crossed")}
+    rng = np.random.default_rng(7)
+    q0s = rng.uniform(-4, 4, (4000, 9))
+    sols = jaxmb.solve_batch(m.constraints, q0s, t, m.params, damped=True)
+    assert np.asarray(sols.converged).mean() > 0.8
+    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[2, 5, 8])
+    assert len(counts) == 2
+    wrap = lambda d: np.where(np.arange(9) % 3 == 2, (d + np.pi) % (2 * np.pi) - np.pi, d)  # noqa: E731
+    for mode, q_exact in exact.items():
+        err = [np.max(np.abs(wrap(c - q_exact))) for c in configs]
+        assert min(err) < TOL64, mode
+    assert np.all(counts > 0.3 * counts.sum())
+
+
+def test_redundant_four_bar_solves_by_least_squares():
+    m = jaxmb.models.four_bar(redundant=True)
+    assert m.constraints(m.q0, 0.0, m.params).shape == (10,)
+    assert tuple(jaxmb.degrees_of_freedom(m.constraints, m.q0, 0.0, m.params)) == (0, 9, 1)
+    t = 0.7
+    exact = four_bar_closed_form(m.params["theta0"] + t, 1.0, 3.0, 2.5, 3.0)
+    rng = np.random.default_rng(1)
+    q0s = exact + 0.1 * rng.normal(size=(64, 9))
+    sols = jaxmb.solve_batch(m.constraints, q0s, t, m.params)
+    assert np.asarray(sols.converged).all()
+    np.testing.assert_allclose(np.asarray(sols.q), np.broadcast_to(exact, (64, 9)), atol=TOL64)
+
+
+def test_underdetermined_system_takes_minimum_norm_steps():
+    circle = lambda q, t: jnp.stack([q[0] ** 2 + q[1] ** 2 - 1.0])  # noqa: E731
+    sol = jaxmb.solve(circle, jnp.array([2.0, 0.0]))
+    assert int(sol.status) == Status.CONVERGED
+    np.testing.assert_allclose(np.asarray(sol.q), [1.0, 0.0], atol=1e-12)
+    sol = jaxmb.solve(circle, jnp.array([0.6, 0.8]) * 3)
+    np.testing.assert_allclose(np.asarray(sol.q), [0.6, 0.8], atol=1e-12)  # radial projection
+
+
+def test_inconsistent_rank_deficient_system_is_singular():
+    f = lambda q, t: jnp.stack([q[0] + q[1] - 1.0, q[0] + q[1] - 2.0, q[0] - q[1]])  # noqa: E731
+    # m = 3 > n = 2, rank 2: least squares fits but never zeroes C -> not converged
+    sol = jaxmb.solve(f, jnp.zeros(2), max_iter=5)
+    assert int(sol.status) != Status.CONVERGED
+    g = lambda q, t: jnp.stack([q[0] + q[1] - 1.0, q[0] + q[1] - 2.0])  # noqa: E731
+    sol = jaxmb.solve(g, jnp.zeros(2))
+    assert int(sol.status) == Status.SINGULAR_JACOBIAN
+
+
+def test_damped_newton_rescues_the_cubic_cycle():
+    plain = jaxmb.solve(cubic, jnp.array([0.0]), max_iter=50)
+    damped = jaxmb.solve(cubic, jnp.array([0.0]), max_iter=50, damped=True)
+    assert int(plain.status) == Status.MAX_ITERATIONS
+    assert int(damped.status) == Status.CONVERGED
+    np.testing.assert_allclose(np.asarray(damped.q), [CUBIC_ROOT], atol=TOL64)
+
+
+# ---------------------------------------------------------------------------------- gradients
+
+
+def _x3_of_rod(rod, t=0.3):
+    m = jaxmb.models.slider_crank()
+    params = dict(m.params, rod=rod)
+    return jaxmb.solve(m.constraints, m.q0, t, params).q[6]
+
+
+def test_gradient_wrt_link_length_matches_closed_form_and_fd():
+    m = jaxmb.models.slider_crank()
+    rod, crank, t = 0.5, m.params["crank"], 0.3
+    theta = m.params["omega"] * t
+    closed = rod / np.sqrt(rod**2 - (crank * np.sin(theta)) ** 2)
+    g = float(jax.grad(_x3_of_rod)(rod))
+    np.testing.assert_allclose(g, closed, rtol=1e-10)
+    h = 1e-6
+    fd = (float(_x3_of_rod(rod + h)) - float(_x3_of_rod(rod - h))) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-7)
+    # forward mode agrees, and the full Jacobian dq/drod matches the closed form's derivative
+    jac = jax.jacfwd(lambda r: jaxmb.solve(m.constraints, m.q0, t, dict(m.params, rod=r)).q)(rod)
+    fd_q = (slider_crank_closed_form(theta, crank, rod + h)
+            - slider_crank_closed_form(theta, crank, rod - h)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(jac), fd_q, atol=1e-7)
+
+
+def test_gradient_wrt_time_is_the_velocity():
+    m = jaxmb.models.slider_crank()
+    t = 0.3
+    dq_dt = jax.jacfwd(lambda t_: jaxmb.solve(m.constraints, m.q0, t_, m.params).q)(t)
+    h = 1e-6
+    theta = lambda tt: m.params["omega"] * tt  # noqa: E731
+    fd = (slider_crank_closed_form(theta(t + h), 0.2, 0.5)
+          - slider_crank_closed_form(theta(t - h), 0.2, 0.5)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(dq_dt), fd, atol=1e-7)
+
+
+def test_gradient_of_redundant_system_and_under_vmap():
+    m = jaxmb.models.four_bar(redundant=True)
+
+    def rocker_angle(crank):
+        return jaxmb.solve(m.constraints, m.q0, 0.2, dict(m.params, crank=crank)).q[8]
+
+    g = jax.vmap(jax.grad(rocker_angle))(jnp.array([0.9, 1.0, 1.1]))
+    for c, gi in zip([0.9, 1.0, 1.1], np.asarray(g), strict=True):
+        h = 1e-6
+        th = m.params["theta0"] + 0.2
+        fd = (four_bar_closed_form(th, c + h, 3.0, 2.5, 3.0)[8]
+              - four_bar_closed_form(th, c - h, 3.0, 2.5, 3.0)[8]) / (2 * h)
+        np.testing.assert_allclose(gi, fd, rtol=1e-6)
+
+
+def test_gradient_of_seed_task4_closed_form():
+    m = jaxmb.models.seed_task4()
+    grad = jax.grad(lambda p: jaxmb.solve(m.constraints, m.q0, params=p).q[1])(m.params)
+    # phi = atan(h / c): dphi/dc = -h / (c^2 + h^2), dphi/dh = c / (c^2 + h^2)
+    np.testing.assert_allclose(float(grad["c"]), -4 / 25, rtol=1e-12)
+    np.testing.assert_allclose(float(grad["h"]), 3 / 25, rtol=1e-12)
+
+
+# ---------------------------------------------------------------- transformations from user code
+
+
+def test_solve_inside_user_jit_and_vmap():
+    m = jaxmb.models.seed_task4()
+
+    @jax.jit
+    def solve_for(c):
+        return jaxmb.solve(m.constraints, m.q0, params={"c": c, "h": 4.0})
+
+    sol = solve_for(3.0)
+    np.testing.assert_allclose(np.asarray(sol.q), [5.0, np.arctan(4 / 3)], atol=1e-12)
+    cs = jnp.array([3.0, 6.0, 1.0])
+    sols = jax.vmap(solve_for)(cs)
+    np.testing.assert_allclose(np.asarray(sols.q[:, 0]), np.sqrt(np.asarray(cs) ** 2 + 16),
+                               atol=1e-12)
+    q0s = jnp.array([[4.0, 0.7], [6.0, 1.0]])
+    sols = jax.jit(jax.vmap(lambda q0: jaxmb.solve(m.constraints, q0, params=m.params)))(q0s)
+    assert np.asarray(sols.converged).all()
+    batch = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
+    np.testing.assert_allclose(np.asarray(batch.q), np.asarray(sols.q), atol=1e-14)
+
+
+def test_solution_is_a_pytree_and_summary_reads_well():
+    q0s = np.array([[-2.0], [0.0], [-1.0]])
+    sols = jaxmb.solve_batch(cubic, q0s, max_iter=20)
+    leaves = jax.tree_util.tree_leaves(sols)
+    assert len(leaves) == 5 and all(leaf.shape[0] == 3 for leaf in leaves)
+    text = sols.summary()
+    assert "2 of 3 solves converged" in text
+    assert "1 MAX_ITERATIONS" in text and "max_iter" in text
+    assert Status.SINGULAR_JACOBIAN.message
+
+
+def test_unique_solutions_treats_angles_modulo_two_pi():
+    sols = jaxmb.Solution(
+        q=np.array([[1.0, 0.5], [1.0, 0.5 + 2 * np.pi], [1.0, np.pi - 1e-9], [1.0, -np.pi + 1e-9],
+                    [2.0, 0.5], [7.0, 7.0]]),
+        status=np.array([0, 0, 0, 0, 0, 3]), iterations=np.zeros(6), residual_norm=np.zeros(6),
+        step_norm=np.zeros(6))
+    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[1])
+    assert sorted(counts.tolist()) == [1, 2, 2]
+    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6)
+    assert sorted(counts.tolist()) == [1, 1, 1, 1, 1]  # without angles nothing wraps
+    with pytest.raises(ValueError, match="angles must index"):
+        jaxmb.unique_solutions(sols, angles=[5])
+
+
+def test_bad_arguments_raise_clear_errors():
+    m = jaxmb.models.seed_task4()
+    with pytest.raises(ValueError, match=r"q0 must have shape \(n,\)"):
+        jaxmb.solve(m.constraints, np.zeros((2, 2)), params=m.params)
+    with pytest.raises(ValueError, match=r"q0s must have shape \(B, n\)"):
+        jaxmb.solve_batch(m.constraints, np.zeros(2), params=m.params)
+    with pytest.raises(ValueError, match="max_iter"):
+        jaxmb.solve(m.constraints, m.q0, params=m.params, max_iter=-1)
+    with pytest.raises(ValueError, match="atol"):
+        jaxmb.solve(m.constraints, m.q0, params=m.params, atol=-1.0)
+    with pytest.raises(ValueError, match="t must be a scalar"):
+        jaxmb.solve(m.constraints, m.q0, t=np.zeros(3), params=m.params)
