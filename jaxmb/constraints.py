@@ -115,8 +115,8 @@ class Constraints:
       name: optional label used in error messages and reprs.
       jacobian: how C_q and C_qt are formed: ``"fwd"`` (``jax.jacfwd``, n forward passes),
         ``"rev"`` (``jax.jacrev``, m reverse passes) or ``"auto"`` (the default: reverse mode
-        when ``3 m <= n``, forward otherwise). Use ``"fwd"`` for a fn that reverse mode cannot
-        differentiate (a ``lax.while_loop`` inside, say).
+        when ``3 m <= n``, forward otherwise, and forward when reverse mode cannot
+        differentiate fn, e.g. a ``lax.while_loop`` inside). The matrices agree to rounding.
 
     All methods take ``params=None``; when given, it is passed to ``fn`` as the third argument.
     Every method is a pure function of its array arguments and works under ``jax.jit``,
@@ -243,11 +243,19 @@ class Constraints:
 
     def _jac(self, f, q, t, params):
         """Jacobian of f(q) by forward or reverse mode, chosen by the shape of C."""
-        mode = self.jacobian
-        if mode == "auto":
-            m = self._num_constraints(q, t, params)
-            mode = "rev" if m * _REV_FACTOR <= q.shape[0] else "fwd"
-        return (jax.jacrev if mode == "rev" else jax.jacfwd)(f)(q)
+        if self.jacobian == "fwd":
+            return jax.jacfwd(f)(q)
+        if self.jacobian == "rev":
+            return jax.jacrev(f)(q)
+        if self._num_constraints(q, t, params) * _REV_FACTOR > q.shape[0]:
+            return jax.jacfwd(f)(q)
+        try:
+            return jax.jacrev(f)(q)
+        except (ValueError, TypeError, NotImplementedError):
+            # fn holds something reverse mode cannot differentiate (a while_loop, a custom_jvp
+            # that cannot be transposed): forward mode gives the same matrix. A genuine error
+            # in fn raises again from here.
+            return jax.jacfwd(f)(q)
 
     def __call__(self, q, t=0.0, params=None):
         """C(q, t): the constraint residuals, shape (m,)."""
