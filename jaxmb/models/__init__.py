@@ -8,6 +8,7 @@ names of its coordinates (in order) and its parameters::
 """
 
 from ._model import Model as Model
+from ._planar import closed_chain as closed_chain
 from ._planar import four_bar as four_bar
 from ._planar import four_bar_closed_form as four_bar_closed_form
 from ._planar import slider_crank as slider_crank
@@ -18,6 +19,7 @@ from ._seed import seed_task4 as seed_task4
 
 __all__ = [
     "Model",
+    "closed_chain",
     "four_bar",
     "four_bar_closed_form",
     "seed_task3",

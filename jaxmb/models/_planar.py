@@ -161,3 +161,62 @@ def four_bar(crank: float = 1.0, coupler: float = 3.0, rocker: float = 2.5, grou
     return Model(cons, q0, FOUR_BAR_NAMES, params,
                  f"planar four-bar, driven crank, {mode} assembly"
                  + (", with a redundant distance constraint" if redundant else ""))
+
+
+def _closed_chain(q, t, params):
+    lengths, ground, theta0, omega = (params["lengths"], params["ground"], params["theta0"],
+                                      params["omega"])
+    n_links = lengths.shape[0]
+    body = q.reshape(n_links, 3)
+    r, th = body[:, :2], body[:, 2]
+    axis = jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+    half = 0.5 * lengths[:, None] * axis
+    base, tip = r - half, r + half
+    origin = jnp.zeros(2, q.dtype)
+    pivot = jnp.stack([ground, jnp.zeros_like(ground)])
+    n_driven = n_links - 2
+    return jnp.concatenate([
+        base[0] - origin,                                        # revolute at the origin
+        (tip[:-1] - base[1:]).reshape(-1),                       # revolutes along the chain
+        tip[-1] - pivot,                                         # revolute at (ground, 0)
+        th[:n_driven] - theta0[:n_driven] - omega[:n_driven] * t,  # angle drivers
+    ])
+
+
+_CLOSED_CHAIN = Constraints(_closed_chain, name="closed_chain")
+
+
+def closed_chain(n_links: int = 10, omega: float = 0.1) -> Model:
+    """A planar closed loop of ``n_links`` moving links and the ground: n = m = 3 n_links.
+
+    Geometry: unit-length links joined end to end by revolutes, the first pinned at the origin
+    and the last at (1, 0), so that with the ground link they form a closed polygon; at t = 0
+    it is the regular (n_links + 1)-gon of unit sides above the x axis. The angles of the first
+    ``n_links - 2`` links are driven, ``theta_i = theta_i(0) + (-1)^i omega * t`` (alternate
+    signs, so the chain flexes instead of swinging as one piece), which leaves no degree of
+    freedom; the last two links close the loop (two assembly modes, elbow up or down). The
+    last two links turn by only 2 pi / (n_links + 1) at t = 0, so for long chains the loop is
+    near its stretched (locked) position and C_q is poorly conditioned there; large ``omega *
+    t`` can leave the loop unable to close.
+
+    Coordinates: ``q = [x_1, y_1, theta_1, ..., x_N, y_N, theta_N]``, each link's reference
+    point at its middle and its x axis from its base joint to its tip joint.
+    ``params = {"lengths", "ground", "theta0", "omega"}`` (arrays of per-link values).
+    ``q0`` is the assembled configuration at t = 0.
+    """
+    if int(n_links) != n_links or n_links < 3:
+        raise ValueError(f"closed_chain needs an integer n_links >= 3, got {n_links!r}")
+    n_links = int(n_links)
+    alpha = 2 * np.pi / (n_links + 1)
+    # Walk the regular polygon clockwise from the origin: link k points at pi - (k + 1) alpha.
+    theta = np.pi - alpha * np.arange(1, n_links + 1)
+    axis = np.stack([np.cos(theta), np.sin(theta)], -1)
+    joints = np.concatenate([np.zeros((1, 2)), np.cumsum(axis, axis=0)])
+    mid = 0.5 * (joints[:-1] + joints[1:])
+    q0 = np.concatenate([mid, theta[:, None]], axis=1).reshape(-1)
+    params = {"lengths": np.ones(n_links), "ground": np.float64(joints[-1, 0]),
+              "theta0": theta, "omega": float(omega) * (-1.0) ** np.arange(n_links)}
+    names = tuple(f"{c}{i + 1}" for i in range(n_links) for c in ("x", "y", "theta"))
+    return Model(_CLOSED_CHAIN, q0, names, params,
+                 f"planar closed loop of {n_links} unit links and the ground, "
+                 f"{n_links - 2} angle drivers")
