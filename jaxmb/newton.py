@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _linalg
 from .constraints import Constraints, as_constraints
 
 __all__ = ["Status", "Solution", "solve", "solve_batch", "unique_solutions", "default_tolerances"]
@@ -113,73 +114,23 @@ def default_tolerances(dtype) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------------------------
-# linear algebra of one Newton step
+# the kernel: a chunk of lanes (guesses) advanced together; a single solve is a chunk of one
 
 
-def _safe_reciprocal(x):
-    nonzero = x > 0
-    return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
+class _Config(NamedTuple):
+    """Static options of the kernel (hashable: part of the jit cache key)."""
 
-
-def _step_square(J, r):
-    """Solve J dq = -r by LU with partial pivoting; flag a numerically singular J.
-
-    Rows and columns are first scaled to unit max-norm, so the singularity test does not depend
-    on the units of the equations or of the coordinates (a badly scaled but regular Jacobian is
-    not reported singular). A zero row or column is singular by definition.
-    """
-    n = J.shape[0]
-    eps = jnp.finfo(J.dtype).eps
-    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
-    Jr = J * row[:, None]
-    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
-    Js = Jr * col[None, :]
-    lu, piv = jax.scipy.linalg.lu_factor(Js)
-    pivots = jnp.abs(jnp.diagonal(lu))
-    singular = ~(jnp.min(pivots) > n * eps)
-    # Keep the solve well defined on singular matrices so no inf/NaN leaks into other lanes.
-    safe_lu = jnp.where(singular, jnp.eye(n, dtype=J.dtype), lu)
-    y = jax.scipy.linalg.lu_solve((safe_lu, piv), -r * row)
-    dq = y * col
-    return jnp.where(singular, jnp.zeros_like(dq), dq), singular
-
-
-def _step_lstsq(J, r, tol):
-    """Least-squares / minimum-norm step -pinv(J) r by SVD with a dtype-aware cut-off.
-
-    For m > n this is a Gauss-Newton step, for m < n the minimum-norm step. The Jacobian counts
-    as singular only when it is rank deficient *and* the linearised equations J dq = -r cannot
-    be met (the step leaves a residual above the tolerance).
-    """
-    m, n = J.shape
-    eps = jnp.finfo(J.dtype).eps
-    U, s, Vt = jnp.linalg.svd(J, full_matrices=False)
-    cutoff = max(m, n) * eps * s[0]
-    keep = s > cutoff
-    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-    dq = -(Vt.T @ (s_inv * (U.T @ r)))
-    rank_deficient = jnp.sum(keep) < min(m, n)
-    lin_res = jnp.max(jnp.abs(J @ dq + r))
-    singular = rank_deficient & ~(lin_res <= tol)
-    return jnp.where(singular, jnp.zeros_like(dq), dq), singular
-
-
-def _newton_step(J, r, tol):
-    m, n = J.shape
-    if m == n:
-        return _step_square(J, r)
-    return _step_lstsq(J, r, tol)
-
-
-# --------------------------------------------------------------------------------------------
-# the kernel
+    max_iter: int
+    damped: bool
+    solver: str  # "gauss" | "lu" | "lstsq", see jaxmb._linalg
+    jacobian_every: int  # 1: Newton; k > 1: reuse C_q and its factors for k steps
 
 
 class _State(NamedTuple):
     q: Any  # current iterate
     q_prev: Any  # the iterate before it (q0 at the start)
-    k: Any
-    status: Any
+    k: Any  # Newton updates taken
+    status: Any  # _RUNNING or a Status code
     residual_norm: Any
     step_norm: Any
 
@@ -188,10 +139,12 @@ def _inf_norm(x):
     return jnp.max(jnp.abs(x)) if x.size else jnp.zeros((), x.dtype)
 
 
-def _init_state(q0):
-    zero = jnp.zeros((), q0.dtype)
-    return _State(q0, q0, jnp.zeros((), jnp.int32), jnp.full((), _RUNNING, jnp.int32),
-                  jnp.full((), jnp.inf, q0.dtype), zero)
+def _init_state(q0s):
+    """State of a batch of lanes, leading axis = lanes."""
+    B = q0s.shape[0]
+    dt = q0s.dtype
+    return _State(q0s, q0s, jnp.zeros((B,), jnp.int32), jnp.full((B,), _RUNNING, jnp.int32),
+                  jnp.full((B,), jnp.inf, dt), jnp.zeros((B,), dt))
 
 
 _ARMIJO = 1e-4  # sufficient-decrease constant of the line search
@@ -226,23 +179,31 @@ def _backtrack(f, q, r, dq):
     return q + alpha * dq
 
 
-def _newton_body(f, atol, rtol, max_iter, damped, state: _State) -> _State:
-    """One Newton iteration: evaluate at q_k, decide whether to stop, otherwise update."""
-    q = state.q
-    r = f(q)
+def _refresh(f, solver, q):
+    """C_q at q, its norm, whether it is finite, and what later steps need of it."""
     J = jax.jacfwd(f)(q)
-    rnorm = _inf_norm(r)
-    finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(J))
-    scale = jnp.max(jnp.sum(jnp.abs(J), axis=1)) * jnp.maximum(1.0, _inf_norm(q))
-    tol = atol + rtol * scale
-    converged = finite & (rnorm <= tol)
-    out_of_iters = state.k >= max_iter
+    finite = jnp.all(jnp.isfinite(J))
+    scale = jnp.max(jnp.sum(jnp.abs(J), axis=1))
+    J = jnp.where(finite, J, 0.0)
+    keep = J if solver == "lstsq" else _linalg.factor(J, solver)
+    return keep, scale, finite
 
-    dq, singular = _newton_step(J, jnp.where(finite, r, 0.0), tol)
-    if damped:
-        q_new = _backtrack(f, q, r, dq)
+
+def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_finite) -> _State:
+    """Decide whether lane st stops at q_k; otherwise take one step. All arrays of one lane."""
+    q = st.q
+    rnorm = _inf_norm(r)
+    finite = jnp.all(jnp.isfinite(r)) & j_finite
+    tol = atol + rtol * scale * jnp.maximum(1.0, _inf_norm(q))
+    converged = finite & (rnorm <= tol)
+    out_of_iters = st.k >= cfg.max_iter
+
+    r_safe = jnp.where(finite, r, 0.0)
+    if cfg.solver == "lstsq":
+        dq, singular = _linalg.lstsq_step(keep, r_safe, tol)
     else:
-        q_new = q + dq
+        dq, singular = _linalg.solve(keep, r_safe, cfg.solver)
+    q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
     step_ok = jnp.all(jnp.isfinite(q_new))
 
     status = jnp.where(
@@ -255,21 +216,65 @@ def _newton_body(f, atol, rtol, max_iter, damped, state: _State) -> _State:
     update = status == _RUNNING
     # When C or C_q is not finite at q_k, q_k is no use to anyone: hand back q_{k-1}, the last
     # iterate where both were finite, with its residual norm (inf if q0 itself is bad).
-    back = ~finite
     return _State(
-        q=jnp.where(update, q_new, jnp.where(back, state.q_prev, q)),
+        q=jnp.where(update, q_new, jnp.where(finite, q, st.q_prev)),
         q_prev=q,
-        k=state.k + update.astype(jnp.int32),
+        k=st.k + update.astype(jnp.int32),
         status=status,
-        residual_norm=jnp.where(finite, rnorm, state.residual_norm),
-        step_norm=jnp.where(update, _inf_norm(dq), state.step_norm),
+        residual_norm=jnp.where(finite, rnorm, st.residual_norm),
+        step_norm=jnp.where(update, _inf_norm(dq), st.step_norm),
     )
 
 
-def _newton_loop(f, q0, atol, rtol, max_iter, damped=False):
-    body = functools.partial(_newton_body, f, atol, rtol, max_iter, damped)
-    state = jax.lax.while_loop(lambda s: s.status == _RUNNING, body, _init_state(q0))
-    return state
+def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, rtol, k_stop):
+    """Advance every lane of ``state`` until it stops or has taken ``k_stop`` updates.
+
+    The loop runs while any lane is active; finished lanes are carried unchanged. C_q is
+    evaluated (and factored) on the first pass and then every ``cfg.jacobian_every`` passes;
+    in between, steps reuse the kept factors (chord steps), which cost one evaluation of C
+    and one pair of triangular solves instead of a Jacobian and a factorisation.
+    """
+
+    def f(q):
+        return cons._call(q, t, params)
+
+    q0 = state.q[0]
+    keep0, scale0, fin0 = jax.eval_shape(lambda q: _refresh(f, cfg.solver, q), q0)
+    zeros = lambda s: jnp.zeros(s.shape, s.dtype)  # noqa: E731
+    B = state.q.shape[0]
+    lanes = lambda s: jnp.zeros((B,) + s.shape, s.dtype)  # noqa: E731
+    keep = jax.tree_util.tree_map(lanes, keep0)
+    scale = lanes(scale0)
+    j_finite = jnp.ones((B,), bool)
+    del zeros, fin0
+
+    refresh_all = jax.vmap(lambda q: _refresh(f, cfg.solver, q))
+    update_all = jax.vmap(functools.partial(_lane_update, f, cfg, atol, rtol))
+
+    def active_of(st):
+        return (st.status == _RUNNING) & (st.k < k_stop)
+
+    def cond(carry):
+        st = carry[0]
+        return jnp.any(active_of(st))
+
+    def body(carry):
+        st, keep, scale, j_finite, it = carry
+        active = active_of(st)
+        r = jax.vmap(f)(st.q)
+        if cfg.jacobian_every == 1:
+            keep, scale, j_finite = refresh_all(st.q)
+        else:
+            keep, scale, j_finite = jax.lax.cond(
+                it % cfg.jacobian_every == 0, refresh_all,
+                lambda q: (keep, scale, jnp.ones_like(j_finite)), st.q)
+        new = update_all(st, r, keep, scale, j_finite)
+        st = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b), new, st)
+        return st, keep, scale, j_finite, it + 1
+
+    carry = (state, keep, scale, j_finite, jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(cond, body, carry)[0]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -299,16 +304,21 @@ def _implicit_jvp(cons, primals, tangents):
     return q_star, dq
 
 
-def _solve_core(cons: Constraints, q0, t, params, atol, rtol, max_iter, damped=False):
-    """Newton solve of one guess; the returned q is differentiable by :func:`_implicit`."""
-    q0, t_, params_ = jax.lax.stop_gradient((q0, t, params))
-
-    def f(q):
-        return cons._call(q, t_, params_)
-
-    st = _newton_loop(f, q0, atol, rtol, max_iter, damped)
+def _solve_one(cons: Constraints, cfg: _Config, q0, t, params, atol, rtol):
+    """Newton solve of one guess (traceable); the returned q is differentiable."""
+    q0_, t_, params_ = jax.lax.stop_gradient((q0, t, params))
+    st = _run_lanes(cons, cfg, _init_state(q0_[None]), t_, params_, atol, rtol,
+                    jnp.asarray(cfg.max_iter + 1, jnp.int32))
+    st = jax.tree_util.tree_map(lambda a: a[0], st)
     q = _implicit(cons, st.q, t, params)
     return Solution(q, st.status, st.k, st.residual_norm, st.step_norm)
+
+
+def _solve_core(cons: Constraints, q0, t, params, atol, rtol, max_iter, damped=False):
+    """One traceable solve with default options (kept for callers inside jaxmb)."""
+    m = jax.eval_shape(lambda q: cons._call(q, t, params), q0).shape[0]
+    cfg = _Config(int(max_iter), bool(damped), _linalg.choose_solver(m, q0.shape[0]), 1)
+    return _solve_one(cons, cfg, q0, t, params, atol, rtol)
 
 
 def _resolve_tolerances(dtype, atol, rtol):
@@ -318,20 +328,21 @@ def _resolve_tolerances(dtype, atol, rtol):
     return jnp.asarray(atol, dtype), jnp.asarray(rtol, dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped"))
-def _solve_jit(cons, q0, t, params, atol, rtol, max_iter, damped):
+@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+def _solve_jit(cons, cfg, q0, t, params, atol, rtol):
     atol, rtol = _resolve_tolerances(q0.dtype, atol, rtol)
-    return _solve_core(cons, q0, t, params, atol, rtol, max_iter, damped)
+    return _solve_one(cons, cfg, q0, t, params, atol, rtol)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped"))
-def _solve_batch_jit(cons, q0s, t, params, atol, rtol, max_iter, damped):
+@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+def _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol):
     atol, rtol = _resolve_tolerances(q0s.dtype, atol, rtol)
+    return jax.vmap(lambda q0: _solve_one(cons, cfg, q0, t, params, atol, rtol))(q0s)
 
-    def one(q0):
-        return _solve_core(cons, q0, t, params, atol, rtol, max_iter, damped)
 
-    return jax.vmap(one)(q0s)
+@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+def _segment_jit(cons, cfg, state, t, params, atol, rtol, k_stop):
+    return _run_lanes(cons, cfg, state, t, params, atol, rtol, k_stop)
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,21 +380,68 @@ def _time_array(t, dtype):
     return t.astype(dtype)
 
 
+def _num_constraints(cons, q, t, params):
+    return jax.eval_shape(lambda q_: cons._call(q_, t, params), q).shape[0]
+
+
+def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver="auto"):
+    max_iter = _check_max_iter(max_iter)
+    m, n = _num_constraints(cons, q, t, params), q.shape[-1]
+    if linear_solver == "auto":
+        solver = _linalg.choose_solver(m, n)
+    elif linear_solver in ("gauss", "lu"):
+        if m != n:
+            raise ValueError(f"linear_solver={linear_solver!r} needs a square system, got m={m} "
+                             f"equations for n={n} coordinates: use 'auto' or 'lstsq'")
+        solver = linear_solver
+    elif linear_solver == "lstsq":
+        solver = "lstsq"
+    else:
+        raise ValueError(f"linear_solver must be 'auto', 'gauss', 'lu' or 'lstsq', got "
+                         f"{linear_solver!r}")
+    if jacobian_every is None:
+        jacobian_every = 1
+    if (not isinstance(jacobian_every, (int, np.integer)) or isinstance(jacobian_every, bool)
+            or jacobian_every < 1):
+        raise ValueError(f"jacobian_every must be an int >= 1, got {jacobian_every!r}")
+    if solver == "lstsq" and jacobian_every != 1:
+        raise ValueError("jacobian_every > 1 (chord steps) needs a square system")
+    return _Config(max_iter, bool(damped), solver, int(jacobian_every))
+
+
+_OPTIONS_DOC = """
+      atol, rtol: stop when ``max|C| <= atol + rtol * ||C_q||_inf * max(1, ||q||_inf)``.
+        ``None`` uses :func:`default_tolerances` of the guesses' dtype.
+      max_iter: maximum number of Newton updates.
+      damped: backtrack each step on ||C||^2 (Armijo halving, at most 12 halvings). Rescues
+        guesses where plain Newton cycles or overshoots (near toggle positions, or across the
+        poles of tan); costs extra evaluations of C per iteration. Off by default.
+      jacobian_every: evaluate and factor C_q every this many iterations and take chord steps
+        with the kept factors in between (1, the default, is full Newton). Chord steps cost one
+        evaluation of C and two triangular solves; convergence slows from quadratic, so this
+        pays off only when factorising is dear (large n). Square systems only.
+      linear_solver: "auto" (default: unrolled elimination for square n <= 4, LU above, SVD
+        least squares for non-square systems), or one of "gauss", "lu", "lstsq"."""
+
+
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,
-          damped: bool = False):
-    """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one initial guess.
+          damped: bool = False, jacobian_every: int | None = None, linear_solver: str = "auto"):
+    cons = as_constraints(fn_or_cons)
+    q0 = _prepare(q0, batched=False)
+    t = _time_array(t, q0.dtype)
+    atol, rtol = _check_tolerances(atol, rtol)
+    cfg = _config(cons, q0, t, params, max_iter, damped, jacobian_every, linear_solver)
+    return _solve_jit(cons, cfg, q0, t, params, atol, rtol)
+
+
+solve.__doc__ = """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one initial guess.
 
     Args:
       fn_or_cons: ``fn(q, t)`` / ``fn(q, t, params)`` or a :class:`jaxmb.Constraints`.
       q0: initial guess, shape ``(n,)``; its dtype sets the precision.
       t: time (scalar).
-      params: pytree passed to ``fn`` as the third argument (omit for ``fn(q, t)``).
-      atol, rtol: stop when ``max|C| <= atol + rtol * ||C_q||_inf * max(1, ||q||_inf)``.
-        ``None`` uses :func:`default_tolerances` of q0's dtype.
-      max_iter: maximum number of Newton updates.
-      damped: backtrack each step on ||C||^2 (Armijo halving, at most 12 halvings). Rescues
-        guesses where plain Newton cycles or overshoots (near toggle positions, or across the
-        poles of tan); costs extra evaluations of C per iteration. Off by default.
+      params: pytree passed to ``fn`` as the third argument (omit for ``fn(q, t)``).""" + \
+    _OPTIONS_DOC + """
 
     Returns:
       :class:`Solution`. Square systems (m = n) take LU steps; m > n takes least-squares
@@ -393,28 +451,170 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter:
     ``sol.q`` with respect to ``t`` and ``params`` follow the implicit function theorem.
     Gradients are meaningful only where ``sol.converged``.
     """
-    cons = as_constraints(fn_or_cons)
-    q0 = _prepare(q0, batched=False)
-    max_iter = _check_max_iter(max_iter)
-    atol, rtol = _check_tolerances(atol, rtol)
-    return _solve_jit(cons, q0, _time_array(t, q0.dtype), params, atol, rtol, max_iter,
-                      bool(damped))
+
+
+# Iteration counts at which solve_batch stops to pack the still-running guesses together.
+_STAGES = (8, 16, 32, 64, 128, 256)
+_SMALL_CHUNK = 64
+_MAX_CHUNK = 4096
+_DEFAULT_MEMORY = 256 * 2**20
+
+
+_CACHE_TARGET = 4 * 2**20  # bytes of working set per chunk that still run at cache speed
+
+
+def _chunk_size(m, n, itemsize, memory_budget):
+    """Guesses per kernel call: a power of two in [64, 4096].
+
+    Small enough that one chunk's working set (C_q, its factors, the jvp temporaries) stays
+    near the CPU caches, where the kernel runs fastest, and never above ``memory_budget``.
+    """
+    per_lane = itemsize * (3 * m * n + n * n + 10 * n + 4 * m + 16)
+    c = max(min(_CACHE_TARGET, int(memory_budget)) // per_lane, 1)
+    c = 1 << (c.bit_length() - 1)
+    return int(min(max(c, _SMALL_CHUNK), _MAX_CHUNK))
+
+
+def _is_traced(*trees):
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
-                max_iter: int = 50, damped: bool = False):
-    """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
+                max_iter: int = 50, damped: bool = False, jacobian_every: int | None = None,
+                linear_solver: str = "auto", chunk_size: int | None = None,
+                memory_budget: int | None = None, progress=False):
+    cons = as_constraints(fn_or_cons)
+    if _is_traced(q0s, t, params):
+        # Inside a user's jit / grad: one traced vmap (runs every guess to the slowest one).
+        q0s = _prepare(q0s, batched=True)
+        t = _time_array(t, q0s.dtype)
+        atol, rtol = _check_tolerances(atol, rtol)
+        cfg = _config(cons, q0s[0], t, params, max_iter, damped, jacobian_every,
+                      linear_solver)
+        return _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol)
+
+    q0s = np.asarray(q0s)
+    if not np.issubdtype(q0s.dtype, np.floating):
+        q0s = q0s.astype(np.asarray(jnp.zeros((), jnp.result_type(float))).dtype)
+    if q0s.ndim != 2:
+        raise ValueError(f"q0s must have shape (B, n), got {q0s.shape}")
+    B, n = q0s.shape
+    dtype = np.asarray(jnp.zeros((), q0s.dtype)).dtype  # what JAX makes of it (x64 off: f32)
+    q0s = q0s.astype(dtype, copy=False)
+    t = _time_array(t, dtype)
+    atol, rtol = _check_tolerances(atol, rtol)
+    atol, rtol = _resolve_tolerances(dtype, atol, rtol)
+    cfg = _config(cons, jnp.asarray(q0s[0]) if B else jnp.zeros(n, dtype), t, params,
+                  max_iter, damped, jacobian_every, linear_solver)
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    m = _num_constraints(cons, jnp.zeros(n, dtype), t, params)
+    if chunk_size is None:
+        chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY)
+    elif not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    chunk_size = int(chunk_size)
+    report = _progress_reporter(progress, B)
+
+    state = _State(q0s.copy(), q0s.copy(), np.zeros(B, np.int32),
+                   np.full(B, _RUNNING, np.int32), np.full(B, np.inf, dtype),
+                   np.zeros(B, dtype))
+    pending = np.arange(B)
+    for k_stop in _stages(cfg.max_iter):
+        if pending.size == 0:
+            break
+        size = chunk_size if pending.size > _SMALL_CHUNK else min(_SMALL_CHUNK, chunk_size)
+        outs = []
+        for lo in range(0, pending.size, size):
+            idx = pending[lo:lo + size]
+            chunk = _gather(state, idx, size)
+            outs.append((idx, _segment_jit(cons, cfg, chunk, t, params, atol, rtol,
+                                           np.int32(k_stop))))
+        for i, (idx, out) in enumerate(outs):
+            _scatter(state, idx, out)
+            report(k_stop, i + 1, len(outs), state.status)
+        pending = pending[state.status[pending] == _RUNNING]
+    return Solution(jnp.asarray(state.q), jnp.asarray(state.status), jnp.asarray(state.k),
+                    jnp.asarray(state.residual_norm), jnp.asarray(state.step_norm))
+
+
+solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
 
     ``t`` and ``params`` are shared by all guesses (``jax.vmap`` :func:`solve` to batch them
     too). Returns a :class:`Solution` whose fields have the batch as their leading axis; every
     guess has its own status, and a failed guess never changes the result of another.
+
+    How it runs: the guesses go through one compiled kernel in chunks of ``chunk_size`` lanes.
+    After 8, 16, 32, ... iterations the guesses still running are packed into fresh chunks, so
+    a few slow guesses never keep the whole batch iterating. Chunk sizes are fixed powers of
+    two, so a new batch size reuses the compiled kernel instead of recompiling, and memory
+    stays bounded by the chunk, whatever B is.
+
+    Called inside a user's ``jit`` or ``grad`` (traced arguments), it falls back to one
+    ``jax.vmap`` of :func:`solve`: differentiable, but every guess then runs as long as the
+    slowest.
+
+    Args:
+      fn_or_cons, q0s, t, params: as for :func:`solve`, with ``q0s`` of shape ``(B, n)``.""" + \
+    _OPTIONS_DOC + """
+      chunk_size: guesses per kernel call; default from ``memory_budget``, at most 4096.
+      memory_budget: bytes the working set of one chunk may take (default 256 MiB); sets the
+        default chunk size from the sizes of C and C_q.
+      progress: ``True`` prints progress to stderr when a batch runs longer than 2 s; or a
+        callable ``progress(done, total)`` called after each chunk.
     """
-    cons = as_constraints(fn_or_cons)
-    q0s = _prepare(q0s, batched=True)
-    max_iter = _check_max_iter(max_iter)
-    atol, rtol = _check_tolerances(atol, rtol)
-    return _solve_batch_jit(cons, q0s, _time_array(t, q0s.dtype), params, atol, rtol, max_iter,
-                            bool(damped))
+
+
+def _stages(max_iter):
+    stops = [s for s in _STAGES if s <= max_iter] + [max_iter + 1]
+    return sorted(set(stops))
+
+
+def _gather(state, idx, size):
+    """The lanes idx of the host state as one chunk of ``size`` lanes (padding inactive)."""
+    pad = size - idx.size
+    out = []
+    for name, a in zip(_State._fields, state, strict=True):
+        x = a[idx]
+        if pad:
+            filler = np.repeat(x[:1], pad, axis=0)
+            if name == "status":
+                filler = np.full(pad, Status.CONVERGED, np.int32)  # inactive padding
+            x = np.concatenate([x, filler])
+        out.append(x)
+    return _State(*out)
+
+
+def _scatter(state, idx, out):
+    for a, b in zip(state, out, strict=True):
+        a[idx] = np.asarray(b)[: idx.size]
+
+
+def _progress_reporter(progress, total):
+    if callable(progress):
+        def report(k_stop, i, n_chunks, status):
+            progress(int(np.sum(status != _RUNNING)), total)
+        return report
+    if not progress:
+        return lambda *a: None
+    import sys
+    import time
+
+    start = time.perf_counter()
+    last = [start]
+
+    def report(k_stop, i, n_chunks, status):
+        now = time.perf_counter()
+        if now - start < 2.0 or (now - last[0] < 1.0 and i < n_chunks):
+            return
+        last[0] = now
+        done = int(np.sum(status != _RUNNING))
+        print(f"\rsolve_batch: {done:,}/{total:,} guesses finished (iterations <= {k_stop}, "
+              f"chunk {i}/{n_chunks}), {now - start:.1f} s", end="", file=sys.stderr,
+              flush=True)
+        if i == n_chunks and done == total:
+            print(file=sys.stderr)
+
+    return report
 
 
 def unique_solutions(sols: Solution, tol: float = 1e-6, angles=None):

@@ -298,3 +298,98 @@ def test_bad_arguments_raise_clear_errors():
         jaxmb.solve(m.constraints, m.q0, params=m.params, atol=-1.0)
     with pytest.raises(ValueError, match="t must be a scalar"):
         jaxmb.solve(m.constraints, m.q0, t=np.zeros(3), params=m.params)
+
+
+# ------------------------------------------------------------------ batching machinery (speed)
+
+
+def _batch_fields(s):
+    return [np.asarray(x) for x in (s.q, s.status, s.iterations, s.residual_norm, s.step_norm)]
+
+
+def test_chunking_and_packing_do_not_change_results():
+    m = jaxmb.models.seed_task4()
+    rng = np.random.default_rng(11)
+    q0s = np.column_stack([rng.uniform(-10, 10, 3001), rng.uniform(-np.pi, np.pi, 3001)])
+    q0s[17] = [1e30, 0.5]  # runs to max_iter: forces packing into small chunks
+    q0s[18] = [np.nan, 0.5]
+    ref = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
+    assert int(ref.status[17]) == Status.MAX_ITERATIONS
+    assert int(ref.status[18]) == Status.NONFINITE
+    for chunk in (64, 1000, 4096):
+        other = jaxmb.solve_batch(m.constraints, q0s, params=m.params, chunk_size=chunk)
+        # statuses and counts exactly; floats to rounding (XLA may vectorise a reduction
+        # differently for another chunk shape)
+        for a, b in zip(_batch_fields(ref), _batch_fields(other), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=0)
+    # the same guesses solved one by one through the traced vmap path agree too
+    traced = jax.jit(lambda q: jaxmb.solve_batch(m.constraints, q, params=m.params))(q0s[:300])
+    for a, b in zip(_batch_fields(ref), _batch_fields(traced), strict=True):
+        np.testing.assert_allclose(a[:300], b, rtol=1e-12, atol=1e-14)
+
+
+def test_empty_batch_and_one_guess():
+    m = jaxmb.models.seed_task4()
+    empty = jaxmb.solve_batch(m.constraints, np.zeros((0, 2)), params=m.params)
+    assert empty.q.shape == (0, 2) and empty.status.shape == (0,)
+    one = jaxmb.solve_batch(m.constraints, m.q0[None], params=m.params)
+    np.testing.assert_allclose(np.asarray(one.q[0]), [5.0, np.arctan(4 / 3)], atol=1e-12)
+
+
+def test_chord_steps_reach_the_same_solutions():
+    m = jaxmb.models.slider_crank()
+    rng = np.random.default_rng(5)
+    q0s = m.q0 + 0.05 * rng.normal(size=(500, 9))
+    newton = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
+    for every in (2, 3):
+        chord = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, jacobian_every=every)
+        ok = np.asarray(newton.converged)
+        assert ok.mean() > 0.99
+        np.testing.assert_array_equal(np.asarray(chord.converged), ok)
+        np.testing.assert_allclose(np.asarray(chord.q)[ok], np.asarray(newton.q)[ok],
+                                   atol=1e-12)
+        assert np.asarray(chord.iterations).mean() >= np.asarray(newton.iterations).mean()
+    single = jaxmb.solve(m.constraints, q0s[0], 0.0, m.params, jacobian_every=3)
+    np.testing.assert_allclose(np.asarray(single.q), np.asarray(newton.q[0]), atol=1e-12)
+
+
+def test_linear_solver_choices_agree():
+    m = jaxmb.models.seed_task4()
+    a = jaxmb.solve(m.constraints, m.q0, params=m.params, linear_solver="gauss")
+    b = jaxmb.solve(m.constraints, m.q0, params=m.params, linear_solver="lu")
+    c = jaxmb.solve(m.constraints, m.q0, params=m.params, linear_solver="lstsq")
+    for s in (a, b, c):
+        np.testing.assert_allclose(np.asarray(s.q), [5.0, np.arctan(4 / 3)], atol=1e-12)
+    r = jaxmb.models.four_bar(redundant=True)
+    with pytest.raises(ValueError, match="square system"):
+        jaxmb.solve(r.constraints, r.q0, 0.0, r.params, linear_solver="lu")
+    with pytest.raises(ValueError, match="linear_solver must be"):
+        jaxmb.solve(m.constraints, m.q0, params=m.params, linear_solver="qr")
+    with pytest.raises(ValueError, match="jacobian_every"):
+        jaxmb.solve_batch(m.constraints, m.q0[None], params=m.params, jacobian_every=0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        jaxmb.solve_batch(m.constraints, m.q0[None], params=m.params, chunk_size=0)
+
+
+def test_progress_callback_sees_every_guess_finish():
+    m = jaxmb.models.seed_task4()
+    seen = []
+    q0s = np.tile(m.q0, (200, 1))
+    jaxmb.solve_batch(m.constraints, q0s, params=m.params, chunk_size=64,
+                      progress=lambda done, total: seen.append((done, total)))
+    assert seen and seen[-1] == (200, 200)
+    assert all(t == 200 for _, t in seen)
+
+
+def test_memory_budget_bounds_the_chunk():
+    from jaxmb.newton import _chunk_size
+
+    assert _chunk_size(90, 90, 8, 2**40) == 64
+    assert _chunk_size(2, 2, 8, 2**40) == 4096
+    assert _chunk_size(9, 9, 8, 2**20) <= 256
+    m = jaxmb.models.closed_chain(10)
+    rng = np.random.default_rng(2)
+    q0s = m.q0 + 0.05 * rng.normal(size=(130, 30))
+    small = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, memory_budget=1)
+    big = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
+    np.testing.assert_allclose(np.asarray(small.q), np.asarray(big.q), rtol=0, atol=1e-14)

@@ -1,0 +1,127 @@
+"""Linear algebra of one Newton step, written for a single (m, n) Jacobian; batches by vmap.
+
+Three ways to solve J dq = -r, chosen by shape (see ``choose_solver``):
+
+``gauss``  unrolled Gaussian elimination with partial pivoting, for square n <= 4. No library
+           call, so under vmap it fuses into plain vector arithmetic (measured 2-5x faster than
+           LAPACK-backed LU for n = 2..3 on the CPU).
+``lu``     LU with partial pivoting (``jax.scipy.linalg.lu_factor``) for larger square systems;
+           the factors can be kept and reused for several steps (chord / Shamanskii Newton).
+``lstsq``  SVD pseudo-inverse for non-square systems: least squares (m > n) or minimum norm
+           (m < n).
+
+Square systems are first scaled so that every row and then every column has unit max-norm;
+the singularity test is then a plain pivot threshold ``n * eps`` that does not depend on the
+units of the equations or the coordinates. A zero row or column is singular.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+GAUSS_MAX_N = 4
+
+
+def choose_solver(m: int, n: int) -> str:
+    if m != n:
+        return "lstsq"
+    return "gauss" if n <= GAUSS_MAX_N else "lu"
+
+
+def _safe_reciprocal(x):
+    nonzero = x > 0
+    return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
+
+
+def _equilibrate(J):
+    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
+    Jr = J * row[:, None]
+    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
+    return Jr * col[None, :], row, col
+
+
+class Factors(NamedTuple):
+    """What a refresh keeps for later steps (arrays of one lane)."""
+
+    lu: Any  # (n, n) LU of the equilibrated J; the equilibrated J itself for "gauss"
+    piv: Any  # (n,) pivots (int32); unused for "gauss"
+    row: Any  # (n,) row scaling
+    col: Any  # (n,) column scaling
+    singular: Any  # () bool
+
+
+def _gauss_solve(A, b):
+    """Solve A x = b (A square, small) by unrolled elimination with partial pivoting."""
+    n = A.shape[0]
+    eps = jnp.finfo(A.dtype).eps
+    idx = jnp.arange(n)
+    M = jnp.concatenate([A, b[:, None]], axis=1)
+    small = jnp.zeros((), bool)
+    for k in range(n):
+        col = jnp.where(idx >= k, jnp.abs(M[:, k]), -1.0)
+        p = jnp.argmax(col)
+        row_p = M[p]
+        row_k = M[k]
+        # swap rows k and p (a no-op when p == k)
+        M = jnp.where((idx == k)[:, None], row_p[None, :],
+                      jnp.where((idx == p)[:, None], row_k[None, :], M))
+        piv = row_p[k]
+        small = small | ~(jnp.abs(piv) > n * eps)
+        piv = jnp.where(jnp.abs(piv) > 0, piv, 1.0)
+        factor = jnp.where(idx > k, M[:, k] / piv, 0.0)
+        M = M - factor[:, None] * row_p[None, :]
+    x = [None] * n
+    for k in reversed(range(n)):
+        s = M[k, n]
+        for j in range(k + 1, n):
+            s = s - M[k, j] * x[j]
+        piv = M[k, k]
+        x[k] = s / jnp.where(jnp.abs(piv) > 0, piv, 1.0)
+    return jnp.stack(x), small
+
+
+def factor(J, solver: str) -> Factors:
+    """Prepare J for ``solve``: equilibrate, and factor unless the solver does it per solve."""
+    n = J.shape[0]
+    Js, row, col = _equilibrate(J)
+    if solver == "gauss":
+        return Factors(Js, jnp.zeros((n,), jnp.int32), row, col, jnp.zeros((), bool))
+    eps = jnp.finfo(J.dtype).eps
+    lu, piv = jax.scipy.linalg.lu_factor(Js)
+    singular = ~(jnp.min(jnp.abs(jnp.diagonal(lu))) > n * eps)
+    # Keep later solves well defined so no inf/NaN appears in this or any other lane.
+    lu = jnp.where(singular, jnp.eye(n, dtype=J.dtype), lu)
+    return Factors(lu, piv.astype(jnp.int32), row, col, singular)
+
+
+def solve(fac: Factors, r, solver: str):
+    """dq with J dq = -r from the factors; zero (and ``singular``) when J is singular."""
+    if solver == "gauss":
+        y, singular = _gauss_solve(fac.lu, -r * fac.row)
+        singular = singular | fac.singular
+    else:
+        y = jax.scipy.linalg.lu_solve((fac.lu, fac.piv), -r * fac.row)
+        singular = fac.singular
+    dq = y * fac.col
+    return jnp.where(singular, jnp.zeros_like(dq), dq), singular
+
+
+def lstsq_step(J, r, tol):
+    """Least-squares / minimum-norm step -pinv(J) r by SVD with a dtype-aware cut-off.
+
+    The Jacobian counts as singular only when it is rank deficient *and* the linearised
+    equations J dq = -r cannot be met (the step leaves a residual above ``tol``).
+    """
+    m, n = J.shape
+    eps = jnp.finfo(J.dtype).eps
+    U, s, Vt = jnp.linalg.svd(J, full_matrices=False)
+    keep = s > max(m, n) * eps * s[0]
+    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    dq = -(Vt.T @ (s_inv * (U.T @ r)))
+    rank_deficient = jnp.sum(keep) < min(m, n)
+    lin_res = jnp.max(jnp.abs(J @ dq + r))
+    singular = rank_deficient & ~(lin_res <= tol)
+    return jnp.where(singular, jnp.zeros_like(dq), dq), singular
