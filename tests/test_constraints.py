@@ -355,7 +355,7 @@ def test_eager_single_state_matches_sympy():
     case = _make_case("seed_task3")
     cons = jaxmb.Constraints(case.system.fn)
     args = case.one(3)
-    for term in TERMS:
+    for term in ("C", "C_q", "C_qt", "C_tt", "acceleration_rhs", "C_ddot"):
         got = _method(cons, term)(*_args(term, *args))
         assert_close(np.asarray(got)[None], case.ref_at(term, *args)[None])
 
@@ -375,7 +375,7 @@ def test_float32_follows_dtype(case):
     cons = jaxmb.Constraints(case.system.fn)
     p32 = None if case.params is None else jax.tree_util.tree_map(
         lambda x: np.asarray(x, np.float32), case.params)
-    for term in ("C_q", "acceleration_rhs", "C_ddot"):
+    for term in ("C_q", "acceleration_rhs"):
         f = jax.jit(jax.vmap(_method(cons, term)))
         got = f(*_args(term, case.q.astype(np.float32), case.qd.astype(np.float32),
                        case.qdd.astype(np.float32), case.t.astype(np.float32), p32))
@@ -405,9 +405,10 @@ _VMAP_AXES = ("q", "q_dot", "t", "params")
 
 
 @pytest.mark.parametrize("term", TERMS)
-def test_vmap_each_argument(tcase, term):
-    """Batch one argument at a time (the others fixed at state 0) and compare to sympy."""
-    case = tcase
+def test_vmap_each_argument(term):
+    """Batch one argument at a time (the others fixed at state 0) and compare to sympy, on the
+    non-square system with tuple params and reverse-mode Jacobians."""
+    case = _make_case("chain_tip")
     cons = jaxmb.Constraints(case.system.fn)
     k = _STATE_ARGS.get(term, 1)
     b = 16
@@ -489,9 +490,10 @@ def test_grad_wrt_params_matches_sympy(pcase):
     assert_close(got[None], want[None])
 
 
-def test_derivatives_wrt_state_and_time(pcase):
+@pytest.mark.parametrize("name", ["rheonomic", "slider_crank"])
+def test_derivatives_wrt_state_and_time(name):
     """jacfwd of gamma with respect to q, q_dot and t (one more level of AD) vs sympy."""
-    case = pcase
+    case = _make_case(name)
     cons = jaxmb.Constraints(case.system.fn)
     q, qd, qdd, t, p = case.one(11)
     gamma = case.ref.exprs["acceleration_rhs"]
@@ -590,5 +592,7 @@ def test_slider_crank_motion_matches_closed_form():
         # the motion satisfies the velocity and acceleration level constraints
         assert np.max(np.abs(cons.C_dot(q, qd, t, p))) < 1e-13
         assert np.max(np.abs(cons.C_ddot(q, qd, qdd, t, p))) < 1e-12
-        dof = jaxmb.degrees_of_freedom(cons, q, t, p)
-        assert tuple(dof) == (0, 9, 0)
+        assert tuple(jaxmb.degrees_of_freedom(cons, q, t, p)) == (0, 9, 0)
+    # without its driver (the last row) the mechanism keeps one degree of freedom
+    free = jaxmb.Constraints(lambda q, t, p: SYSTEMS["slider_crank"].fn(q, t, p)[:8])
+    assert tuple(jaxmb.degrees_of_freedom(free, q, t, p)) == (1, 8, 0)

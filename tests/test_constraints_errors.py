@@ -360,32 +360,6 @@ def test_dof_with_a_redundant_equation():
     assert jaxmb.degrees_of_freedom(fn, Q2, params=1.0, t=0.0).redundant == 2
 
 
-def test_dof_of_a_planar_four_bar_with_and_without_a_driver():
-    """Four-bar in absolute coordinates (3 moving links, 9 coordinates, 4 revolute joints):
-    one degree of freedom; a crank driver removes it."""
-    a, b, c, d = 1.0, 3.0, 2.5, 3.2  # crank, coupler, rocker, ground
-
-    def four_bar(q, t, driven):
-        x1, y1, t1, x2, y2, t2, x3, y3, t3 = q
-        eqs = [x1 - a / 2 * jnp.cos(t1), y1 - a / 2 * jnp.sin(t1),
-               x1 + a / 2 * jnp.cos(t1) - x2 + b / 2 * jnp.cos(t2),
-               y1 + a / 2 * jnp.sin(t1) - y2 + b / 2 * jnp.sin(t2),
-               x2 + b / 2 * jnp.cos(t2) - x3 - c / 2 * jnp.cos(t3),
-               y2 + b / 2 * jnp.sin(t2) - y3 - c / 2 * jnp.sin(t3),
-               x3 - c / 2 * jnp.cos(t3) - d, y3 - c / 2 * jnp.sin(t3)]
-        if driven:
-            eqs.append(t1 - 0.5 * t)
-        return jnp.stack(eqs)
-
-    # assemble at crank angle 1.0 with a few Newton steps (any assembly will do)
-    free = jaxmb.Constraints(functools.partial(four_bar, driven=False))
-    driven = jaxmb.Constraints(functools.partial(four_bar, driven=True))
-    sol = jaxmb.solve(driven, np.array([0.3, 0.4, 1.0, 1.8, 1.6, 0.1, 3.5, 1.0, 1.3]), 2.0)
-    assert bool(sol.converged)
-    assert jaxmb.degrees_of_freedom(free, sol.q, 2.0) == (1, 8, 0)
-    assert jaxmb.degrees_of_freedom(driven, sol.q, 2.0) == (0, 9, 0)
-
-
 def test_dof_threshold_follows_the_dtype():
     """A singular value 1e-10 of the largest counts in float64 and not in float32."""
 
