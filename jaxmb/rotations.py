@@ -45,6 +45,7 @@ from __future__ import annotations
 import functools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -74,7 +75,7 @@ __all__ = [
 ]
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
-_FRAMES = ("global", "body")
+_FRAMES = {"global": 0, "body": 1}
 
 # Gimbal lock is declared when sin (or cos) of half the proper-Euler middle angle falls below
 # this many machine epsilons of the input dtype. The matrix rebuilt from the locked angles is
@@ -117,46 +118,63 @@ def _common_dtype(*xs):
     return jnp.result_type(*xs)
 
 
-def _const(value, dtype):
-    """A NumPy constant as a JAX array of ``dtype`` (keeps float32 inputs float32)."""
-    return jnp.asarray(np.asarray(value), dtype=dtype)
-
-
 def _eps(dtype):
     return float(jnp.finfo(dtype).eps)
 
 
+def _parity(i, j, k):
+    """+1 if (i, j, k) is a cyclic order of (0, 1, 2), -1 otherwise."""
+    return 1 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1
+
+
+# Layout of a sequence code, the small integer array that parametrises every Euler kernel.
+# The sequence is data, not a static argument, so one compiled kernel serves all 24 sequences.
+# Entries 0-2: the axes (0 = x, 1 = y, 2 = z) in intrinsic form, i.e. A = R(c0) R(c1) R(c2):
+# the user's axes for an intrinsic sequence, reversed for an extrinsic one (an extrinsic
+# sequence ijk with angles (a, b, c) is the intrinsic sequence KJI with angles (c, b, a)).
+_I, _J, _L = 3, 4, 5  # extrinsic form i, j and the axis completing (i, j) (see _ep_to_euler)
+_PARITY, _PROPER, _EXTRINSIC = 6, 7, 8
+
+
 @functools.cache
-def _parse_seq_cached(seq):
+def _seq_code_cached(seq):
     if len(seq) != 3 or not (seq.isupper() or seq.islower()):
         return None
     low = seq.lower()
     if any(c not in _AXIS_INDEX for c in low) or low[0] == low[1] or low[1] == low[2]:
         return None
     axes = tuple(_AXIS_INDEX[c] for c in low)
-    return axes, seq.islower()
+    extrinsic = seq.islower()
+    # An intrinsic sequence IJK with angles (a, b, c) is the extrinsic sequence kji with
+    # angles (c, b, a); the Euler-parameter kernel works on the extrinsic form.
+    i, j, k = axes if extrinsic else axes[::-1]
+    proper = i == k
+    l_axis = 3 - i - j if proper else k
+    intrinsic_axes = axes[::-1] if extrinsic else axes
+    code = np.array(
+        [*intrinsic_axes, i, j, l_axis, _parity(i, j, l_axis), int(proper), int(extrinsic)],
+        np.int32,
+    )
+    code.setflags(write=False)
+    return code
 
 
-def _parse_seq(seq, fn):
-    """(axes in the user's order, extrinsic flag) of an Euler sequence name."""
-    parsed = _parse_seq_cached(seq) if isinstance(seq, str) else None
-    if parsed is None:
+def _seq_code(seq, fn):
+    """The sequence code of an Euler sequence name; ValueError naming ``fn`` if unknown."""
+    code = _seq_code_cached(seq) if isinstance(seq, str) else None
+    if code is None:
         raise ValueError(
             f"{fn}: unknown Euler sequence {seq!r}; expected three letters, all from 'XYZ' "
             "(intrinsic) or all from 'xyz' (extrinsic), with no two consecutive letters equal, "
             "e.g. 'ZXZ', 'XYZ', 'zyx'"
         )
-    return parsed
+    return code
 
 
-def _check_frame(frame, fn):
-    if frame not in _FRAMES:
+def _frame_code(frame, fn):
+    if not isinstance(frame, str) or frame not in _FRAMES:
         raise ValueError(f"{fn}: `frame` must be 'global' or 'body'; got {frame!r}")
-
-
-def _parity(i, j, k):
-    """+1 if (i, j, k) is a cyclic order of (0, 1, 2), -1 otherwise."""
-    return 1 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1
+    return np.int32(_FRAMES[frame])
 
 
 def _safe_hypot(x, y):
@@ -186,7 +204,7 @@ def _canonical_sign(p):
 
 
 # --------------------------------------------------------------------------------------------
-# Single-instance kernels (broadcast with jnp.vectorize in the public functions)
+# Single-instance kernels (broadcast with jnp.vectorize in the jitted implementations)
 # --------------------------------------------------------------------------------------------
 
 
@@ -201,27 +219,25 @@ def _skew_kernel(v):
     )
 
 
+def _unit(axis, dtype):
+    """Coordinate unit vector of a (traced) axis index."""
+    return (jnp.arange(3) == axis).astype(dtype)
+
+
 def _elementary_matrix(axis, angle):
-    """Rotation by ``angle`` about coordinate axis ``axis`` (0, 1, 2): P + c (I - P) + s K,
-    with P the projector on the axis and K its cross-product matrix (exact 0s and 1s)."""
-    dtype = angle.dtype
-    e = np.zeros(3)
-    e[axis] = 1.0
-    proj = np.outer(e, e)
-    cross = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
-    return (
-        _const(proj, dtype)
-        + jnp.cos(angle) * _const(np.eye(3) - proj, dtype)
-        + jnp.sin(angle) * _const(cross, dtype)
-    )
+    """Rotation by ``angle`` about coordinate axis ``axis``: P + cos (I - P) + sin K, with P the
+    projector on the axis and K its cross-product matrix (so the 0s and 1s are exact)."""
+    e = _unit(axis, angle.dtype)
+    proj = jnp.outer(e, e)
+    eye = jnp.eye(3, dtype=angle.dtype)
+    return proj + jnp.cos(angle) * (eye - proj) + jnp.sin(angle) * _skew_kernel(e)
 
 
 def _elementary_quat(axis, angle):
     half = 0.5 * angle
-    z = jnp.zeros((), angle.dtype)
-    vec = [z, z, z]
-    vec[axis] = jnp.sin(half)
-    return jnp.stack([jnp.cos(half), *vec])
+    return jnp.concatenate(
+        [jnp.reshape(jnp.cos(half), (1,)), jnp.sin(half) * _unit(axis, angle.dtype)]
+    )
 
 
 def _quat_mul_kernel(p, q):
@@ -263,119 +279,103 @@ def _matrix_to_ep_kernel(A):
             jnp.stack([s03, s13, s23, d[3]]),
         ]
     )
-    k = jnp.argmax(d)
-    row = m[k]
-    p = row / (2.0 * jnp.sqrt(jnp.maximum(row[k], 0.25)))
+    pick = (jnp.arange(4) == jnp.argmax(d)).astype(A.dtype)  # one-hot: a dot, not a gather
+    row = pick @ m
+    p = row / (2.0 * jnp.sqrt(jnp.maximum(pick @ d, 0.25)))
     # Unit norm even for a slightly non-orthogonal A; |p| >= 1/2 here, so no guard is needed.
     p = p / jnp.sqrt(jnp.dot(p, p))
     return _canonical_sign(p) * p
 
 
-def _euler_to_matrix_kernel(angles, axes, extrinsic):
-    mats = [_elementary_matrix(a, angles[n]) for n, a in enumerate(axes)]
-    if extrinsic:
-        mats = mats[::-1]
-    return mats[0] @ mats[1] @ mats[2]
+def _intrinsic_angles(angles, code):
+    """The user's angles in the order of the intrinsic-form axes code[0:3]."""
+    return jnp.where(code[_EXTRINSIC] == 1, angles[::-1], angles)
 
 
-def _euler_to_ep_kernel(angles, axes, extrinsic):
-    qs = [_elementary_quat(a, angles[n]) for n, a in enumerate(axes)]
-    if extrinsic:
-        qs = qs[::-1]
-    q = _quat_mul_kernel(_quat_mul_kernel(qs[0], qs[1]), qs[2])
+def _euler_to_matrix_kernel(angles, code):
+    a = _intrinsic_angles(angles, code)
+    R0, R1, R2 = (_elementary_matrix(code[n], a[n]) for n in range(3))
+    return (R0 @ R1) @ R2
+
+
+def _euler_to_ep_kernel(angles, code):
+    a = _intrinsic_angles(angles, code)
+    q0, q1, q2 = (_elementary_quat(code[n], a[n]) for n in range(3))
+    q = _quat_mul_kernel(_quat_mul_kernel(q0, q1), q2)
     return _canonical_sign(q) * q
 
 
-def _ep_to_euler_kernel(p, axes, extrinsic):
+def _ep_to_euler_kernel(p, code):
     """Euler angles of any (not necessarily unit) p, for any sequence, in one parametrised path.
 
-    Work in the extrinsic form (i, j, k): A = R_k(phi3) R_j(phi2) R_i(phi1); an intrinsic
-    sequence IJK with angles (a, b, c) is the extrinsic sequence kji with angles (c, b, a).
-    For a proper-Euler sequence (k == i) the product of the three elementary quaternions is
+    Work in the extrinsic form (i, j, k): A = R_k(phi3) R_j(phi2) R_i(phi1). For a
+    proper-Euler sequence (k == i) the product of the three elementary quaternions is
 
-        [cos(b/2) cos(s), cos(b/2) sin(s), sin(b/2) cos(d), sin(b/2) sin(d)]
+        [cos(b/2) cos(s), cos(b/2) sin(s), sin(b/2) cos(d), par * sin(b/2) sin(d)]
 
-    on the components (0, i, j, l) (sign of the last one by the parity of (i, j, l), l the
-    remaining axis), with s = (phi1 + phi3)/2 and d = (phi3 - phi1)/2, so b, s, d follow from
-    two hypots and two atan2s. A Tait-Bryan sequence reduces to the proper-Euler case by a
-    fixed 45-degree change of variables on the quaternion components (the method of Bernardes
-    and Viollet, 2022), after which the middle angle is shifted by -pi/2.
+    on the components (0, i, j, l), with l the remaining axis, par the parity of (i, j, l),
+    b = phi2, s = (phi1 + phi3)/2 and d = (phi3 - phi1)/2; so b, s and d follow from two hypots
+    and two atan2s. A Tait-Bryan sequence (l == k) reduces to that case by a fixed 45-degree
+    change of variables on the quaternion components (Bernardes and Viollet, 2022), after
+    which the middle angle is shifted by -pi/2 and the third one takes the parity's sign.
     """
     dtype = p.dtype
-    if extrinsic:
-        i, j, k = axes
-    else:
-        k, j, i = axes
-    proper = i == k
-    l_axis = 3 - i - j if proper else k
-    eps_ijl = float(_parity(i, j, l_axis))
+    i, j, l_axis = code[_I], code[_J], code[_L]
+    par = code[_PARITY].astype(dtype)
+    proper = code[_PROPER] == 1
+    extrinsic = code[_EXTRINSIC] == 1
     q0, qi, qj, ql = p[0], p[1 + i], p[1 + j], p[1 + l_axis]
-    if proper:
-        a, b, c, d = q0, qi, qj, eps_ijl * ql
-    else:
-        a, b, c, d = q0 - qj, qi + eps_ijl * ql, qj + q0, eps_ijl * ql - qi
+    a = jnp.where(proper, q0, q0 - qj)
+    b = jnp.where(proper, qi, qi + par * ql)
+    c = jnp.where(proper, qj, qj + q0)
+    d = jnp.where(proper, par * ql, par * ql - qi)
 
     r_ab = _safe_hypot(a, b)
     r_cd = _safe_hypot(c, d)
     total = _safe_hypot(r_ab, r_cd)
     tol = _LOCK_EPS_FACTOR * _eps(dtype)
-    lock_zero = r_cd <= tol * total  # middle proper-Euler angle 0: only s is defined
-    lock_pi = r_ab <= tol * total  # middle proper-Euler angle pi: only d is defined
+    lock_zero = r_cd <= tol * total  # proper-Euler middle angle 0: only s is defined
+    lock_pi = r_ab <= tol * total  # proper-Euler middle angle pi: only d is defined
     locked = lock_zero | lock_pi
 
     middle = 2.0 * jnp.arctan2(r_cd, r_ab)
     half_sum = _safe_atan2(b, a, lock_pi)
     half_diff = _safe_atan2(d, c, lock_zero)
     # In lock, fill in the undefined half-angle so that the user's third angle comes out zero:
-    # extrinsic -> phi3 = 0 -> d = -s; intrinsic -> phi1 = 0 -> d = s.
-    fill = 1.0 if not extrinsic else -1.0
+    # extrinsic -> phi3 = 0 -> d = -s; intrinsic (user's third is phi1) -> phi1 = 0 -> d = s.
+    fill = jnp.where(extrinsic, -1.0, 1.0).astype(dtype)
     half_diff = jnp.where(lock_zero, fill * half_sum, half_diff)
     half_sum = jnp.where(lock_pi, fill * half_diff, half_sum)
 
-    phi1 = half_sum - half_diff
-    phi3 = half_sum + half_diff
-    if not proper:
-        phi3 = eps_ijl * phi3
-        middle = middle - 0.5 * math.pi
-    phi1 = _wrap(phi1)
-    phi3 = _wrap(phi3)
-    # Exact zeros for the locked angle (wrap(0) is already 0; this also fixes -0.0).
-    if extrinsic:
-        phi3 = jnp.where(locked, 0.0, phi3)
-        out = jnp.stack([phi1, middle, phi3])
-    else:
-        phi1 = jnp.where(locked, 0.0, phi1)
-        out = jnp.stack([phi3, middle, phi1])
-    return out.astype(dtype), locked
+    phi1 = _wrap(half_sum - half_diff)
+    phi3 = _wrap(jnp.where(proper, 1.0, par) * (half_sum + half_diff))
+    middle = jnp.where(proper, middle, middle - 0.5 * math.pi)
+    first = jnp.where(extrinsic, phi1, phi3)
+    third = jnp.where(extrinsic, phi3, phi1)
+    third = jnp.where(locked, 0.0, third)  # exact 0 (not -0.0, not a rounding residue)
+    return jnp.stack([first, middle, third]).astype(dtype), locked
 
 
-def _rate_columns(angles, axes, extrinsic, frame):
-    """Columns b1, b2, b3 of B with omega = B @ angle_rates, in the user's angle order."""
+def _rate_matrix_kernel(angles, code, body):
+    """B with omega = B @ angle_rates; column n is the axis of angle n in the chosen frame.
+
+    In intrinsic form A = R0 R1 R2, the rate of the angle of factor Rn adds R0 .. R(n-1) e_n
+    to the global omega and (R(n+1) .. R2)^T e_n to the body one.
+    """
     dtype = angles.dtype
-    unit = [_const(np.eye(3)[a], dtype) for a in axes]
-    R = [_elementary_matrix(a, angles[n]) for n, a in enumerate(axes)]
-    # Write the user's sequence as A = M1 @ M2 @ M3 (intrinsic: Mn = R_n; extrinsic: the
-    # reversed order). The rate of the angle of factor Mn contributes, in the global frame,
-    # (M1 .. M(n-1)) e_n, and in the body frame (M(n+1) .. M3)^T e_n.
-    order = [2, 1, 0] if extrinsic else [0, 1, 2]  # user angle index of M1, M2, M3
-    M = [R[n] for n in order]
-    e = [unit[n] for n in order]
-    if frame == "global":
-        cols_m = [e[0], M[0] @ e[1], M[0] @ (M[1] @ e[2])]
-    else:
-        cols_m = [M[2].T @ (M[1].T @ e[0]), M[2].T @ e[1], e[2]]
-    cols = [None, None, None]
-    for pos, n in enumerate(order):
-        cols[n] = cols_m[pos]
-    return cols
+    a = _intrinsic_angles(angles, code)
+    R0, R1, R2 = (_elementary_matrix(code[n], a[n]) for n in range(3))
+    e0, e1, e2 = (_unit(code[n], dtype) for n in range(3))
+    cols_global = jnp.stack([e0, R0 @ e1, R0 @ (R1 @ e2)], axis=1)
+    cols_body = jnp.stack([R2.T @ (R1.T @ e0), R2.T @ e1, e2], axis=1)
+    B = jnp.where(body == 1, cols_body, cols_global)
+    # Back to the user's angle order.
+    return jnp.where(code[_EXTRINSIC] == 1, B[:, ::-1], B)
 
 
-def _rate_matrix_kernel(angles, axes, extrinsic, frame):
-    return jnp.stack(_rate_columns(angles, axes, extrinsic, frame), axis=-1)
-
-
-def _rate_matrix_inverse_kernel(angles, axes, extrinsic, frame):
-    b1, b2, b3 = _rate_columns(angles, axes, extrinsic, frame)
+def _rate_matrix_inverse_kernel(angles, code, body):
+    B = _rate_matrix_kernel(angles, code, body)
+    b1, b2, b3 = B[:, 0], B[:, 1], B[:, 2]
     det = jnp.dot(b1, jnp.cross(b2, b3))
     singular = jnp.abs(det) <= _RATE_SINGULAR_EPS_FACTOR * _eps(angles.dtype)
     safe_det = jnp.where(singular, 1.0, det)
@@ -394,30 +394,91 @@ def _ep_to_axis_angle_kernel(p):
     nonzero = n2 > 0
     n = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, n2, 1.0)), 0.0)
     angle = 2.0 * jnp.arctan2(n, p[0])
-    default = _const([1.0, 0.0, 0.0], p.dtype)
+    default = _unit(0, p.dtype)
     axis = jnp.where(nonzero, e / jnp.where(nonzero, n, 1.0), default)
     return axis, angle
 
 
 def _normalize_kernel(v):
-    # Scale by the largest magnitude first, so tiny (even subnormal) vectors normalize exactly
-    # instead of underflowing in v . v.
-    m = jnp.max(jnp.abs(v))
+    # Scale by the largest magnitude first, so tiny vectors normalize exactly instead of
+    # underflowing in v . v. (XLA on CPU flushes subnormals to zero; those count as zero.)
+    # The scale cancels in v / |v|, so it is held constant for AD: differentiating through it
+    # would square a tiny number and overflow.
+    m = jax.lax.stop_gradient(jnp.max(jnp.abs(v)))
     nonzero = m > 0
     w = v / jnp.where(nonzero, m, 1.0)
     n = jnp.sqrt(jnp.where(nonzero, jnp.dot(w, w), 1.0))
-    default = _const(np.eye(v.shape[0])[0], v.dtype)
+    default = (jnp.arange(v.shape[0]) == 0).astype(v.dtype)
     return jnp.where(nonzero, w / n, default)
 
 
 def _e_matrix_kernel(p):
     e0, e = p[0], p[1:]
-    return jnp.concatenate([-e[:, None], _skew_kernel(e) + e0 * jnp.eye(3, dtype=p.dtype)], axis=1)
+    eye = jnp.eye(3, dtype=p.dtype)
+    return jnp.concatenate([-e[:, None], _skew_kernel(e) + e0 * eye], axis=1)
 
 
 def _g_matrix_kernel(p):
     e0, e = p[0], p[1:]
-    return jnp.concatenate([-e[:, None], -_skew_kernel(e) + e0 * jnp.eye(3, dtype=p.dtype)], axis=1)
+    eye = jnp.eye(3, dtype=p.dtype)
+    return jnp.concatenate([-e[:, None], -_skew_kernel(e) + e0 * eye], axis=1)
+
+
+def _angular_velocity_kernel(p, p_dot, body):
+    mat = jnp.where(body == 1, _g_matrix_kernel(p), _e_matrix_kernel(p))
+    return 2.0 * (mat @ p_dot)
+
+
+def _ep_rates_kernel(p, omega, body):
+    mat = jnp.where(body == 1, _g_matrix_kernel(p), _e_matrix_kernel(p))
+    return 0.5 * (mat.T @ omega)
+
+
+def _axis_angle_to_ep_kernel(axis, angle):
+    u = _normalize_kernel(axis)
+    half = 0.5 * angle
+    return jnp.concatenate([jnp.reshape(jnp.cos(half), (1,)), jnp.sin(half) * u])
+
+
+# --------------------------------------------------------------------------------------------
+# Jitted, broadcasting implementations. Sequence codes and frames are traced arguments, so a
+# shape and dtype compile once for every sequence and frame; under a user's jit these inline.
+# --------------------------------------------------------------------------------------------
+
+
+def _broadcasting(kernel, signature, n_data):
+    """jit(vectorize(kernel)) over the first ``n_data`` arguments; the rest (sequence code,
+    frame flag) are passed unbatched to every instance."""
+
+    @jax.jit
+    def impl(*args):
+        data, extra = args[:n_data], args[n_data:]
+        return jnp.vectorize(lambda *x: kernel(*x, *extra), signature=signature)(*data)
+
+    return impl
+
+
+_skew = _broadcasting(_skew_kernel, "(3)->(3,3)", 1)
+_euler_to_matrix = _broadcasting(_euler_to_matrix_kernel, "(3)->(3,3)", 1)
+_euler_to_ep = _broadcasting(_euler_to_ep_kernel, "(3)->(4)", 1)
+_ep_to_euler = _broadcasting(_ep_to_euler_kernel, "(4)->(3),()", 1)
+_ep_to_matrix = _broadcasting(_ep_to_matrix_kernel, "(4)->(3,3)", 1)
+_matrix_to_ep = _broadcasting(_matrix_to_ep_kernel, "(3,3)->(4)", 1)
+_axis_angle_to_ep = _broadcasting(_axis_angle_to_ep_kernel, "(3),()->(4)", 2)
+_ep_to_axis_angle = _broadcasting(_ep_to_axis_angle_kernel, "(4)->(3),()", 1)
+_normalize = _broadcasting(_normalize_kernel, "(n)->(n)", 1)
+_quat_mul = _broadcasting(_quat_mul_kernel, "(4),(4)->(4)", 2)
+_e_matrix = _broadcasting(_e_matrix_kernel, "(4)->(3,4)", 1)
+_g_matrix = _broadcasting(_g_matrix_kernel, "(4)->(3,4)", 1)
+_angular_velocity = _broadcasting(_angular_velocity_kernel, "(4),(4)->(3)", 2)
+_ep_rates = _broadcasting(_ep_rates_kernel, "(4),(3)->(4)", 2)
+_rate_matrix = _broadcasting(_rate_matrix_kernel, "(3)->(3,3)", 1)
+_rate_matrix_inverse = _broadcasting(_rate_matrix_inverse_kernel, "(3)->(3,3),()", 1)
+
+
+@jax.jit
+def _matrix_to_euler(A, code):
+    return _ep_to_euler(_matrix_to_ep(A), code)
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,7 +496,7 @@ def skew(v):
       Shape ``(..., 3, 3)``, antisymmetric.
     """
     v = _checked(v, (3,), "skew", "v")
-    return jnp.vectorize(_skew_kernel, signature="(3)->(3,3)")(v)
+    return _skew(v)
 
 
 def euler_to_matrix(angles, seq="ZXZ"):
@@ -449,10 +510,9 @@ def euler_to_matrix(angles, seq="ZXZ"):
     Returns:
       ``A``, shape ``(..., 3, 3)``, mapping body components to global ones.
     """
-    axes, extrinsic = _parse_seq(seq, "euler_to_matrix")
+    code = _seq_code(seq, "euler_to_matrix")
     angles = _checked(angles, (3,), "euler_to_matrix", "angles")
-    kernel = functools.partial(_euler_to_matrix_kernel, axes=axes, extrinsic=extrinsic)
-    return jnp.vectorize(kernel, signature="(3)->(3,3)")(angles)
+    return _euler_to_matrix(angles, code)
 
 
 def euler_parameters_to_euler(p, seq="ZXZ", *, return_gimbal_lock=False):
@@ -471,10 +531,9 @@ def euler_parameters_to_euler(p, seq="ZXZ", *, return_gimbal_lock=False):
       rebuild the rotation. Lock is declared when the middle angle is within about
       ``256 * eps`` of its singular value, so the rebuilt matrix matches to that order.
     """
-    axes, extrinsic = _parse_seq(seq, "euler_parameters_to_euler")
+    code = _seq_code(seq, "euler_parameters_to_euler")
     p = _checked(p, (4,), "euler_parameters_to_euler", "p")
-    kernel = functools.partial(_ep_to_euler_kernel, axes=axes, extrinsic=extrinsic)
-    angles, locked = jnp.vectorize(kernel, signature="(4)->(3),()")(p)
+    angles, locked = _ep_to_euler(p, code)
     return (angles, locked) if return_gimbal_lock else angles
 
 
@@ -495,10 +554,10 @@ def matrix_to_euler(A, seq="ZXZ", *, return_gimbal_lock=False):
     ``[e0, e1, e2, e3]``, scalar first) and :func:`euler_parameters_to_euler`, which is accurate
     for every rotation, including near gimbal lock and near pi.
     """
-    _parse_seq(seq, "matrix_to_euler")
+    code = _seq_code(seq, "matrix_to_euler")
     A = _checked(A, (3, 3), "matrix_to_euler", "A")
-    p = matrix_to_euler_parameters(A)
-    return euler_parameters_to_euler(p, seq, return_gimbal_lock=return_gimbal_lock)
+    angles, locked = _matrix_to_euler(A, code)
+    return (angles, locked) if return_gimbal_lock else angles
 
 
 def euler_parameters_to_matrix(p):
@@ -515,7 +574,7 @@ def euler_parameters_to_matrix(p):
       ``A``, shape ``(..., 3, 3)``.
     """
     p = _checked(p, (4,), "euler_parameters_to_matrix", "p")
-    return jnp.vectorize(_ep_to_matrix_kernel, signature="(4)->(3,3)")(p)
+    return _ep_to_matrix(p)
 
 
 def matrix_to_euler_parameters(A):
@@ -534,7 +593,7 @@ def matrix_to_euler_parameters(A):
       ``e0 == 0``, the first nonzero component positive).
     """
     A = _checked(A, (3, 3), "matrix_to_euler_parameters", "A")
-    return jnp.vectorize(_matrix_to_ep_kernel, signature="(3,3)->(4)")(A)
+    return _matrix_to_ep(A)
 
 
 def euler_to_euler_parameters(angles, seq="ZXZ"):
@@ -548,10 +607,9 @@ def euler_to_euler_parameters(angles, seq="ZXZ"):
       ``p``, shape ``(..., 4)``, unit, canonical sign as :func:`matrix_to_euler_parameters`
       (``e0 >= 0``), so both give the same ``p`` for the same rotation.
     """
-    axes, extrinsic = _parse_seq(seq, "euler_to_euler_parameters")
+    code = _seq_code(seq, "euler_to_euler_parameters")
     angles = _checked(angles, (3,), "euler_to_euler_parameters", "angles")
-    kernel = functools.partial(_euler_to_ep_kernel, axes=axes, extrinsic=extrinsic)
-    return jnp.vectorize(kernel, signature="(3)->(4)")(angles)
+    return _euler_to_ep(angles, code)
 
 
 def axis_angle_to_euler_parameters(axis, angle):
@@ -573,12 +631,7 @@ def axis_angle_to_euler_parameters(axis, angle):
     dtype = _common_dtype(axis, angle)
     axis, angle = axis.astype(dtype), angle.astype(dtype)
 
-    def kernel(ax, ang):
-        u = _normalize_kernel(ax)
-        half = 0.5 * ang
-        return jnp.concatenate([jnp.reshape(jnp.cos(half), (1,)), jnp.sin(half) * u])
-
-    return jnp.vectorize(kernel, signature="(3),()->(4)")(axis, angle)
+    return _axis_angle_to_ep(axis, angle)
 
 
 def euler_parameters_to_axis_angle(p):
@@ -594,7 +647,7 @@ def euler_parameters_to_axis_angle(p):
       (see :func:`matrix_to_euler_parameters`).
     """
     p = _checked(p, (4,), "euler_parameters_to_axis_angle", "p")
-    return jnp.vectorize(_ep_to_axis_angle_kernel, signature="(4)->(3),()")(p)
+    return _ep_to_axis_angle(p)
 
 
 def normalize(v):
@@ -602,8 +655,8 @@ def normalize(v):
 
     Meant for Euler parameters ``p = [e0, e1, e2, e3]`` (scalar first), shape ``(..., 4)``, but
     works for any trailing length ``n >= 1``. The norm is computed after scaling by the largest
-    entry, so even subnormal vectors normalise correctly. The zero vector maps to
-    ``[1, 0, ..., 0]`` (the identity, for Euler parameters) with a finite gradient.
+    entry, so tiny vectors (down to the smallest normal number) normalise correctly. The zero
+    vector maps to ``[1, 0, ..., 0]`` (the identity, for Euler parameters) with a finite gradient.
     """
     v = _as_float(v)
     if v.ndim < 1 or v.shape[-1] < 1:
@@ -611,7 +664,7 @@ def normalize(v):
             f"normalize: `v` must have shape (..., n) with n >= 1; got an array of shape "
             f"{tuple(v.shape)}"
         )
-    return jnp.vectorize(_normalize_kernel, signature="(n)->(n)")(v)
+    return _normalize(v)
 
 
 def compose_euler_parameters(p, q):
@@ -631,15 +684,13 @@ def compose_euler_parameters(p, q):
     p = _checked(p, (4,), "compose_euler_parameters", "p")
     q = _checked(q, (4,), "compose_euler_parameters", "q")
     dtype = _common_dtype(p, q)
-    return jnp.vectorize(_quat_mul_kernel, signature="(4),(4)->(4)")(
-        p.astype(dtype), q.astype(dtype)
-    )
+    return _quat_mul(p.astype(dtype), q.astype(dtype))
 
 
 def conjugate_euler_parameters(p):
     """``[e0, -e1, -e2, -e3]``: the inverse rotation of a unit ``p`` (scalar first)."""
     p = _checked(p, (4,), "conjugate_euler_parameters", "p")
-    return p * _const([1.0, -1.0, -1.0, -1.0], p.dtype)
+    return p * jnp.asarray([1.0, -1.0, -1.0, -1.0], dtype=p.dtype)
 
 
 def to_scipy_quat(p):
@@ -664,7 +715,7 @@ def e_matrix(p):
     ``E p = 0``. This is the matrix Nikravesh calls G.
     """
     p = _checked(p, (4,), "e_matrix", "p")
-    return jnp.vectorize(_e_matrix_kernel, signature="(4)->(3,4)")(p)
+    return _e_matrix(p)
 
 
 def g_matrix(p):
@@ -675,7 +726,7 @@ def g_matrix(p):
     ``G G^T = |p|^2 I`` and ``G p = 0``. This is the matrix Nikravesh calls L.
     """
     p = _checked(p, (4,), "g_matrix", "p")
-    return jnp.vectorize(_g_matrix_kernel, signature="(4)->(3,4)")(p)
+    return _g_matrix(p)
 
 
 def angular_velocity(p, p_dot, frame="global"):
@@ -693,16 +744,11 @@ def angular_velocity(p, p_dot, frame="global"):
     Returns:
       Shape ``(..., 3)``.
     """
-    _check_frame(frame, "angular_velocity")
+    body = _frame_code(frame, "angular_velocity")
     p = _checked(p, (4,), "angular_velocity", "p")
     p_dot = _checked(p_dot, (4,), "angular_velocity", "p_dot")
     dtype = _common_dtype(p, p_dot)
-    mat = _e_matrix_kernel if frame == "global" else _g_matrix_kernel
-
-    def kernel(p, pd):
-        return 2.0 * (mat(p) @ pd)
-
-    return jnp.vectorize(kernel, signature="(4),(4)->(3)")(p.astype(dtype), p_dot.astype(dtype))
+    return _angular_velocity(p.astype(dtype), p_dot.astype(dtype), body)
 
 
 def euler_parameter_rates(p, omega, frame="global"):
@@ -719,16 +765,11 @@ def euler_parameter_rates(p, omega, frame="global"):
     Returns:
       Shape ``(..., 4)``.
     """
-    _check_frame(frame, "euler_parameter_rates")
+    body = _frame_code(frame, "euler_parameter_rates")
     p = _checked(p, (4,), "euler_parameter_rates", "p")
     omega = _checked(omega, (3,), "euler_parameter_rates", "omega")
     dtype = _common_dtype(p, omega)
-    mat = _e_matrix_kernel if frame == "global" else _g_matrix_kernel
-
-    def kernel(p, w):
-        return 0.5 * (mat(p).T @ w)
-
-    return jnp.vectorize(kernel, signature="(4),(3)->(4)")(p.astype(dtype), omega.astype(dtype))
+    return _ep_rates(p.astype(dtype), omega.astype(dtype), body)
 
 
 def euler_rate_matrix(angles, seq="ZXZ", frame="global"):
@@ -747,11 +788,10 @@ def euler_rate_matrix(angles, seq="ZXZ", frame="global"):
     Returns:
       Shape ``(..., 3, 3)``.
     """
-    axes, extrinsic = _parse_seq(seq, "euler_rate_matrix")
-    _check_frame(frame, "euler_rate_matrix")
+    code = _seq_code(seq, "euler_rate_matrix")
+    body = _frame_code(frame, "euler_rate_matrix")
     angles = _checked(angles, (3,), "euler_rate_matrix", "angles")
-    kernel = functools.partial(_rate_matrix_kernel, axes=axes, extrinsic=extrinsic, frame=frame)
-    return jnp.vectorize(kernel, signature="(3)->(3,3)")(angles)
+    return _rate_matrix(angles, code, body)
 
 
 def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global", *, return_singular=False):
@@ -776,13 +816,10 @@ def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global", *, return_singu
       Shape ``(..., 3, 3)`` (and the flag). Near, but not at, lock the entries grow like
       ``1 / |det B|``: that is the true inverse.
     """
-    axes, extrinsic = _parse_seq(seq, "euler_rate_matrix_inverse")
-    _check_frame(frame, "euler_rate_matrix_inverse")
+    code = _seq_code(seq, "euler_rate_matrix_inverse")
+    body = _frame_code(frame, "euler_rate_matrix_inverse")
     angles = _checked(angles, (3,), "euler_rate_matrix_inverse", "angles")
-    kernel = functools.partial(
-        _rate_matrix_inverse_kernel, axes=axes, extrinsic=extrinsic, frame=frame
-    )
-    inv, singular = jnp.vectorize(kernel, signature="(3)->(3,3),()")(angles)
+    inv, singular = _rate_matrix_inverse(angles, code, body)
     return (inv, singular) if return_singular else inv
 
 
@@ -796,10 +833,12 @@ def euler_rates_to_angular_velocity(angles, angle_rates, seq="ZXZ", frame="globa
     Returns:
       Shape ``(..., 3)``.
     """
-    angles = _checked(angles, (3,), "euler_rates_to_angular_velocity", "angles")
-    rates = _checked(angle_rates, (3,), "euler_rates_to_angular_velocity", "angle_rates")
+    fn = "euler_rates_to_angular_velocity"
+    code, body = _seq_code(seq, fn), _frame_code(frame, fn)
+    angles = _checked(angles, (3,), fn, "angles")
+    rates = _checked(angle_rates, (3,), fn, "angle_rates")
     dtype = _common_dtype(angles, rates)
-    B = euler_rate_matrix(angles.astype(dtype), seq, frame)
+    B = _rate_matrix(angles.astype(dtype), code, body)
     return jnp.einsum("...ij,...j->...i", B, rates.astype(dtype))
 
 
@@ -817,11 +856,11 @@ def angular_velocity_to_euler_rates(
     Returns:
       Shape ``(..., 3)`` (and the flag).
     """
-    angles = _checked(angles, (3,), "angular_velocity_to_euler_rates", "angles")
-    omega = _checked(omega, (3,), "angular_velocity_to_euler_rates", "omega")
+    fn = "angular_velocity_to_euler_rates"
+    code, body = _seq_code(seq, fn), _frame_code(frame, fn)
+    angles = _checked(angles, (3,), fn, "angles")
+    omega = _checked(omega, (3,), fn, "omega")
     dtype = _common_dtype(angles, omega)
-    inv, singular = euler_rate_matrix_inverse(
-        angles.astype(dtype), seq, frame, return_singular=True
-    )
+    inv, singular = _rate_matrix_inverse(angles.astype(dtype), code, body)
     rates = jnp.einsum("...ij,...j->...i", inv, omega.astype(dtype))
     return (rates, singular) if return_singular else rates
