@@ -29,6 +29,10 @@ gradients at the identity, at gimbal lock and at rotations by pi. Floating dtype
 (float32 in, float32 out); integer input is promoted to JAX's default float. Wrong trailing
 shapes, unknown sequences and unknown frames raise ``ValueError`` at trace time.
 
+The kernels are jit-compiled with the sequence and the frame passed as data, so an eager call
+compiles once per input shape and dtype (a fraction of a second), whatever the sequence;
+inside a user's ``jax.jit`` they inline into the caller's computation.
+
 Angular velocity uses Haug's E and G matrices (Computer-Aided Kinematics and Dynamics of
 Mechanical Systems, 1989)::
 
@@ -77,16 +81,17 @@ __all__ = [
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 _FRAMES = {"global": 0, "body": 1}
 
-# Gimbal lock is declared when sin (or cos) of half the proper-Euler middle angle falls below
-# this many machine epsilons of the input dtype. The matrix rebuilt from the locked angles is
-# then off by about twice that, i.e. a few hundred eps: ~5e-14 in float64, ~3e-5 in float32.
-# Exact-lock inputs built in floating point sit a few eps off the lock, well inside the band.
-_LOCK_EPS_FACTOR = 128.0
+# Gimbal lock is declared when the sine of half the (proper-Euler) distance of the middle angle
+# from its singular value is at most this many machine epsilons of the input dtype, i.e. the
+# middle angle is within 64 eps of it. The matrix rebuilt from the locked angles is then off
+# by at most ~128 eps (~3e-14 in float64, ~1.5e-5 in float32). Matrices built in floating point
+# at an exact lock measure about 1 eps off it, well inside the band.
+_LOCK_EPS_FACTOR = 32.0
 
 # The Euler-rate matrix is called singular when |det| (= |sin| or |cos| of the middle angle)
-# falls below this many eps; beyond it the rates from the exact inverse are still accurate
+# is at most this many eps; outside, the rates from the exact inverse are still accurate
 # (relative error ~ eps / |det|), only large.
-_RATE_SINGULAR_EPS_FACTOR = 128.0
+_RATE_SINGULAR_EPS_FACTOR = 32.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -528,8 +533,8 @@ def euler_parameters_to_euler(p, seq="ZXZ", *, return_gimbal_lock=False):
     Returns:
       Angles, shape ``(..., 3)``, in scipy's ``as_euler`` ranges (module docstring). At gimbal
       lock the third angle is exactly 0 and the first carries the rotation; the angles always
-      rebuild the rotation. Lock is declared when the middle angle is within about
-      ``256 * eps`` of its singular value, so the rebuilt matrix matches to that order.
+      rebuild the rotation. Lock is declared when the middle angle is within ``64 * eps`` of
+      its singular value (eps of the input dtype), so the rebuilt matrix matches to ~128 eps.
     """
     code = _seq_code(seq, "euler_parameters_to_euler")
     p = _checked(p, (4,), "euler_parameters_to_euler", "p")
@@ -798,7 +803,7 @@ def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global", *, return_singu
     """Matrix ``B^-1`` with ``angle_rates = B^-1 @ omega``, safe at gimbal lock.
 
     Away from lock this is the exact inverse of :func:`euler_rate_matrix`. Where
-    ``|det B| <= 128 eps`` (middle angle at its singular value to within that) the first and
+    ``|det B| <= 32 eps`` (middle angle at its singular value to within that) the first and
     third rates are not separable; then the generalized inverse that keeps the **third rate
     zero** is returned (rows ``b1, b2, 0``, where ``b1`` and ``b2``, the first two columns of
     ``B``, are perpendicular unit vectors), matching the third-angle-zero rule of

@@ -196,14 +196,22 @@ def test_euler_parameters_vs_scipy(sampler, rng):
 
 
 @pytest.mark.parametrize("sampler", [near_identity, near_pi])
-@pytest.mark.parametrize("seq", ["ZXZ", "xyx", "XYZ", "zyx"])
+@pytest.mark.parametrize("seq", SEQS)
 def test_matrix_to_euler_near_identity_and_pi(sampler, seq, rng):
+    """Rebuilds the matrix everywhere; equals scipy's angles wherever they are well defined
+    (the identity is a gimbal lock of every proper-Euler sequence, and some rotations by pi
+    are locks too)."""
     ref = sampler(rng, N)
     A = ref.as_matrix()
     angles = np.asarray(rot.matrix_to_euler(A, seq))
     assert np.all(np.isfinite(angles))
     check_ranges(angles, seq)
     np.testing.assert_allclose(np.asarray(rot.euler_to_matrix(angles, seq)), A, atol=TOL_MATRIX)
+    s = scipy_euler(ref, seq)
+    middle = s[:, 1] if is_proper(seq) else s[:, 1] + np.pi / 2  # lock at 0 and pi
+    conditioned = np.abs(np.sin(middle)) > 1e-3
+    err = np.abs(angle_diff(angles[conditioned], s[conditioned]))
+    assert err.max(initial=0.0) <= 1e-12 / 1e-3  # rounding times the condition number
 
 
 def test_canonical_sign_at_pi():
@@ -738,7 +746,7 @@ def test_float32_special_sets():
         assert back.dtype == np.float32 and np.all(np.isfinite(np.asarray(back)))
         assert bool(lock[1]) and bool(lock[2])
         err = np.abs(np.asarray(rot.euler_to_matrix(back, seq)) - np.asarray(A)).max()
-        assert err <= 1e-4  # the lock band is 256 float32 eps wide
+        assert err <= 2e-5  # the lock band: middle angle within 64 float32 eps
     p = rot.matrix_to_euler_parameters(special_matrices().astype(np.float32))
     assert p.dtype == np.float32 and np.all(np.isfinite(np.asarray(p)))
 
