@@ -160,7 +160,7 @@ def test_gimbal_lock_neighbourhood(seq, rng):
     on_set = offsets == 0
     assert np.all(lock[on_set]) and not np.any(lock[np.abs(offsets) >= 1e-12])
     assert np.all(angles[lock, 2] == 0.0)
-    # Where scipy also calls it locked (it uses |offset| <= 1e-7), the angles agree exactly.
+    # On the set scipy also calls it locked (it uses |offset| <= 1e-7) and the angles agree.
     s = scipy_euler(ref, seq)
     assert np.abs(angle_diff(angles[on_set], s[on_set])).max() <= TOL_ROUND_TRIP
     # Away from scipy's lock band the angles are well defined; their condition number there
