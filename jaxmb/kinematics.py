@@ -1,0 +1,469 @@
+"""Velocity, acceleration and kinematic analysis over time.
+
+Given the constraint equations C(q, t) = 0 of a driven mechanism (as many independent equations
+as coordinates), the velocities and accelerations follow from the time derivatives of C:
+
+    C_q q_dot  = nu    = -C_t
+    C_q q_ddot = gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt
+
+:func:`velocities` and :func:`accelerations` solve these linear systems at one configuration.
+:func:`kinematic_analysis` drives the mechanism through a sequence of times: at each time it
+solves positions by Newton-Raphson, warm-started from the previous time's solution extrapolated
+along its velocity and acceleration (so the mechanism stays on its assembly branch and Newton
+needs two or three iterations), then velocities and accelerations. The whole sweep is one
+jit-compiled ``lax.scan``. A time at which the mechanism locks (no position solution, or a
+numerically singular C_q) is flagged, and the first such time is reported.
+
+Linear systems: square (m = n) by LU; redundant (m > n, consistent) by least squares and
+underdetermined (m < n) by the minimum-norm solution, both through the pseudo-inverse.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .constraints import Constraints, as_constraints
+from .newton import Status, _resolve_tolerances, _solve_core
+
+__all__ = ["KinematicAnalysis", "accelerations", "kinematic_analysis", "velocities"]
+
+_PREDICTORS = ("quadratic", "linear", "none")
+
+
+# --------------------------------------------------------------------------------------------
+# linear algebra
+
+
+def _factor(J):
+    """A reusable solver for J x = b: LU for square J, the pseudo-inverse otherwise."""
+    m, n = J.shape
+    if m == n:
+        lu = jax.scipy.linalg.lu_factor(J)
+        return lambda b: jax.scipy.linalg.lu_solve(lu, b)
+    P = jnp.linalg.pinv(J)
+    return lambda b: P @ b
+
+
+def _safe_reciprocal(x):
+    nonzero = x > 0
+    return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
+
+
+def _rcond(J):
+    """Reciprocal condition number of C_q after row and column equilibration.
+
+    Rows and columns are scaled to unit max-norm first, so the number does not depend on the
+    units of the equations or of the coordinates. It is ``sigma_min / sigma_max`` of the scaled
+    matrix, where ``sigma_min`` is the ``min(m, n)``-th singular value: 0 for a zero row or
+    column, and small near a lock (a toggle, dead-centre or change point). A diagnostic only:
+    no gradient flows through it.
+    """
+    J = jax.lax.stop_gradient(J)
+    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
+    Jr = J * row[:, None]
+    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
+    s = jnp.linalg.svd(Jr * col[None, :], compute_uv=False)
+    return jnp.where(s[0] > 0, s[-1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
+
+
+def default_singular_tol(dtype) -> float:
+    """Default threshold on the reciprocal condition number of C_q: ``eps ** (1/3)``.
+
+    float64: about 6e-6; float32: about 5e-3. At a lock (a fold of the solution curve)
+    Newton converges only linearly and stops within about ``sqrt(tolerance)`` of the double
+    root, where the reciprocal condition number is of order ``sqrt(eps)``: the threshold sits
+    above that, so a time exactly at the lock is flagged, and far below the values met even
+    very near it (the number grows like the square root of the distance from the lock, so at
+    1e-10 of the time scale away from it it is already above 1e-5).
+    """
+    return float(jnp.finfo(dtype).eps) ** (1.0 / 3.0)
+
+
+# --------------------------------------------------------------------------------------------
+# velocities and accelerations at one configuration
+
+
+def _prepare_q(q, name="q"):
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.result_type(float))
+    if q.ndim != 1:
+        raise ValueError(f"{name} must have shape (n,), got shape {q.shape} (use jax.vmap for "
+                         f"a batch of configurations)")
+    return q
+
+
+def _like(v, q, name):
+    v = jnp.asarray(v)
+    if v.shape != q.shape:
+        raise ValueError(f"{name} must have the shape of q, {q.shape}, got shape {v.shape}")
+    return v.astype(q.dtype)
+
+
+def _scalar_time(t, dtype):
+    t = jnp.asarray(t)
+    if t.ndim != 0:
+        raise ValueError(f"t must be a scalar, got shape {t.shape}")
+    return t.astype(dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("cons",))
+def _velocities_jit(cons, q, t, params):
+    J = cons.C_q(q, t, params)
+    return _factor(J)(cons.velocity_rhs(q, t, params))
+
+
+@functools.partial(jax.jit, static_argnames=("cons",))
+def _accelerations_jit(cons, q, q_dot, t, params):
+    J = cons.C_q(q, t, params)
+    return _factor(J)(cons.acceleration_rhs(q, q_dot, t, params))
+
+
+def velocities(fn_or_cons, q, t=0.0, params=None):
+    """Velocities q_dot from C_q q_dot = nu = -C_t at a solved configuration q.
+
+    Args:
+      fn_or_cons: ``fn(q, t)`` / ``fn(q, t, params)`` or a :class:`jaxmb.Constraints`.
+      q: a configuration that satisfies C(q, t) = 0, shape ``(n,)``.
+      t: time (scalar).
+      params: pytree passed to ``fn`` (omit for ``fn(q, t)``).
+
+    Returns:
+      ``q_dot``, shape ``(n,)``, in q's dtype. Square systems are solved by LU; a redundant
+      system (m > n) by least squares, an underdetermined one (m < n) by the minimum-norm
+      solution (the velocities are then not unique: add drivers). At a singular C_q (a locked
+      configuration) the result is not finite or meaningless: :func:`kinematic_analysis`
+      reports such times.
+
+    Jit-compiled; works under ``jit``, ``vmap`` and ``grad``.
+    """
+    cons = as_constraints(fn_or_cons)
+    q = _prepare_q(q)
+    return _velocities_jit(cons, q, _scalar_time(t, q.dtype), params)
+
+
+def accelerations(fn_or_cons, q, q_dot, t=0.0, params=None):
+    """Accelerations q_ddot from C_q q_ddot = gamma at a configuration q with velocities q_dot.
+
+    ``gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt`` (:meth:`Constraints.acceleration_rhs`,
+    two nested jvps, no Hessian). ``q`` must satisfy C = 0 and ``q_dot`` the velocity equations
+    (e.g. from :func:`velocities`). Shapes, solvers and transformations as :func:`velocities`.
+    """
+    cons = as_constraints(fn_or_cons)
+    q = _prepare_q(q)
+    q_dot = _like(q_dot, q, "q_dot")
+    return _accelerations_jit(cons, q, q_dot, _scalar_time(t, q.dtype), params)
+
+
+# --------------------------------------------------------------------------------------------
+# the analysis result
+
+
+class KinematicAnalysis(NamedTuple):
+    """Result of :func:`kinematic_analysis`: a pytree, so it passes through ``jit`` and ``vmap``.
+
+    The leading axis of every per-time field is the time axis (N samples); under ``jax.vmap``
+    a batch axis comes first.
+
+    Attributes:
+      times: the analysis times, shape ``(N,)``.
+      q, q_dot, q_ddot: positions, velocities and accelerations, shape ``(N, n)``. At a time
+        whose position solve failed all three are NaN; at a converged time where C_q is
+        numerically singular (``rcond < singular_tol``) ``q`` is the solution but ``q_dot`` and
+        ``q_ddot`` are NaN (they are unbounded at a lock).
+      status: the Newton :class:`jaxmb.Status` code of each time's position solve, ``(N,)``.
+      iterations: Newton iterations taken at each time, ``(N,)``.
+      residual_norm: max|C| at the returned position (at the last iterate where a solve
+        failed), ``(N,)``.
+      rcond: reciprocal condition number of the row- and column-equilibrated C_q at each
+        solved position (NaN where the solve failed), ``(N,)``.
+      locked: True where the solve failed or ``rcond < singular_tol``, ``(N,)``.
+      lock_index: index of the first locked time, -1 when none (int32 scalar).
+      lock_time: ``times[lock_index]``, NaN when none (scalar).
+    """
+
+    times: Any
+    q: Any
+    q_dot: Any
+    q_ddot: Any
+    status: Any
+    iterations: Any
+    residual_norm: Any
+    rcond: Any
+    locked: Any
+    lock_index: Any
+    lock_time: Any
+
+    @property
+    def converged(self):
+        """Boolean (array): ``status == Status.CONVERGED`` at each time."""
+        return self.status == Status.CONVERGED
+
+    @property
+    def ok(self):
+        """Boolean (array) per time: converged and not locked; q, q_dot, q_ddot all valid."""
+        return ~self.locked
+
+    def summary(self) -> str:
+        """A readable account of the sweep: how many times converged, and the first lock.
+
+        Runs eagerly (it reads the values). For a batch (from ``jax.vmap``) it reports how many
+        trajectories locked and the earliest lock.
+        """
+        status = np.asarray(self.status)
+        times = np.asarray(self.times)
+        lock_index = np.asarray(self.lock_index)
+        if status.ndim == 1:
+            return _summary_one(status, times, np.asarray(self.locked), int(lock_index),
+                                np.asarray(self.rcond), np.asarray(self.iterations))
+        status = status.reshape(-1, status.shape[-1])
+        lock_index = lock_index.reshape(-1)
+        times = times.reshape(-1, times.shape[-1])
+        if times.shape[0] == 1:
+            times = np.broadcast_to(times, status.shape)
+        B, N = status.shape
+        ok = int(np.sum(status == Status.CONVERGED))
+        lines = [f"{B} trajectories of {N} times: {ok} of {B * N} position solves converged."]
+        locked = lock_index >= 0
+        if locked.any():
+            first = np.flatnonzero(locked)
+            lane = first[np.argmin(times[first, lock_index[first]])]
+            lines.append(f"{int(locked.sum())} of {B} trajectories lock; the earliest, "
+                         f"trajectory {lane}, at t = {times[lane, lock_index[lane]]:.6g} "
+                         f"(time index {lock_index[lane]}).")
+        else:
+            lines.append("No trajectory locks.")
+        return "\n".join(lines)
+
+
+def _summary_one(status, times, locked, lock_index, rcond, iterations):
+    N = status.size
+    ok = status == Status.CONVERGED
+    lines = [f"{int(ok.sum())} of {N} position solves converged"
+             + (f" (Newton iterations per time: median {int(np.median(iterations[ok]))}, "
+                f"max {int(iterations[ok].max())})." if ok.any() else ".")]
+    if lock_index < 0:
+        if ok.any():
+            k = int(np.nanargmin(np.where(ok, rcond, np.nan)))
+            lines.append(f"No lock: C_q stays regular (smallest reciprocal condition number "
+                         f"{rcond[k]:.3g}, at t = {times[k]:.6g}).")
+        return "\n".join(lines)
+    s = int(status[lock_index])
+    if s == Status.CONVERGED:
+        why = (f"C_q is numerically singular there (reciprocal condition number "
+               f"{rcond[lock_index]:.2g}): a toggle, dead-centre or change point")
+    else:
+        why = f"{Status(s).name}: {Status(s).message}"
+    lines.append(f"LOCK at t = {times[lock_index]:.6g} (time index {lock_index} of {N}): {why}")
+    if lock_index > 0:
+        lines.append(f"  (the last unlocked time is t = {times[lock_index - 1]:.6g}; the lock "
+                     f"lies between the two)")
+    n_failed = int(np.sum(~ok))
+    n_locked = int(np.sum(locked))
+    lines.append(f"{n_locked} of {N} times locked, {n_failed} of them without a position "
+                 f"solution.")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# the sweep
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _implicit(cons: Constraints, q_star, converged, singular_tol, t, params):
+    """Identity on a solved q_star, carrying the implicit-function tangent dq = -C_q^+ dC.
+
+    Where the solve did not converge, or C_q is singular there (reciprocal condition number
+    below ``singular_tol``), the tangent is zero and the linear solve is made with the
+    identity, so no inf or NaN can reach a gradient through a masked-out time (reverse mode
+    transposes the solve even where its cotangent is zero).
+    """
+    return q_star
+
+
+@_implicit.defjvp
+def _implicit_jvp(cons, primals, tangents):
+    q_star, converged, singular_tol, t, params = primals
+    _, _, _, t_dot, params_dot = tangents
+    q_star = jax.lax.stop_gradient(q_star)
+    _, rhs = jax.jvp(lambda t_, p_: cons._call(q_star, t_, p_), (t, params), (t_dot, params_dot))
+    J = jax.jacfwd(lambda q: cons._call(q, t, params))(q_star)
+    m, n = J.shape
+    regular = converged & (_rcond(J) >= singular_tol)
+    J = jnp.where(regular, J, jnp.eye(m, n, dtype=J.dtype))
+    dq = _factor(J)(-jnp.where(regular, rhs, 0.0))
+    return q_star, jnp.where(regular, dq, 0.0)
+
+
+class _Carry(NamedTuple):
+    q: Any  # last converged configuration
+    q_dot: Any  # its velocity (zeros when unknown)
+    q_ddot: Any
+    t: Any  # its time
+    has_rates: Any  # whether q_dot and q_ddot may be used for the prediction
+
+
+def _sweep(cons, q0, times, params, atol, rtol, max_iter, damped, predictor, singular_tol):
+    dtype = q0.dtype
+    n = q0.shape[0]
+    nan = jnp.asarray(jnp.nan, dtype)
+    params_ng = jax.lax.stop_gradient(params)
+
+    def step(carry: _Carry, t):
+        t_ng = jax.lax.stop_gradient(t)
+        dt = t_ng - carry.t
+        if predictor == "quadratic":
+            guess = carry.q + carry.q_dot * dt + 0.5 * carry.q_ddot * dt * dt
+        elif predictor == "linear":
+            guess = carry.q + carry.q_dot * dt
+        else:
+            guess = carry.q
+        # Guarded prediction: the extrapolated guess is used only where it does not raise max|C|
+        # above that of the previous solution (near a toggle the extrapolation can overshoot
+        # onto the other branch, or past the fold).
+        if predictor != "none":
+            def residual(q_):
+                r = jnp.max(jnp.abs(cons._call(q_, t_ng, params_ng)))
+                return jnp.where(jnp.isfinite(r), r, jnp.inf)
+
+            use = carry.has_rates & (residual(guess) <= residual(carry.q))
+            guess = jnp.where(use, guess, carry.q)
+        sol = _solve_core(cons, guess, t_ng, params_ng, atol, rtol, max_iter, damped)
+        iterations = sol.iterations
+        converged = sol.status == Status.CONVERGED
+        q_solved = jax.lax.stop_gradient(sol.q)
+
+        # Positions carry their implicit-function tangent; velocities and accelerations are
+        # solved at them (and so differentiate through them). At masked-out times everything
+        # is evaluated at the last good configuration with the identity as the matrix, so no
+        # inf or NaN enters any value or gradient that is kept.
+        q = _implicit(cons, q_solved, converged, singular_tol, t, params)
+        q_eval = jnp.where(converged, q, carry.q)
+        J = cons.C_q(q_eval, t, params)
+        rcond = jnp.where(converged, _rcond(J), nan)
+        regular = converged & (rcond >= singular_tol)
+        m = J.shape[0]
+        solve = _factor(jnp.where(regular, J, jnp.eye(m, n, dtype=dtype)))
+        q_dot = solve(jnp.where(regular, cons.velocity_rhs(q_eval, t, params), 0.0))
+        q_dot = jnp.where(regular, q_dot, 0.0)
+        q_ddot = solve(jnp.where(regular, cons.acceleration_rhs(q_eval, q_dot, t, params), 0.0))
+        q_ddot = jnp.where(regular, q_ddot, 0.0)
+
+        rates_ok = regular & jnp.all(jnp.isfinite(q_dot)) & jnp.all(jnp.isfinite(q_ddot))
+        new_carry = _Carry(
+            q=jnp.where(converged, q_solved, carry.q),
+            q_dot=jnp.where(rates_ok, jax.lax.stop_gradient(q_dot), 0.0),
+            q_ddot=jnp.where(rates_ok, jax.lax.stop_gradient(q_ddot), 0.0),
+            t=jnp.where(converged, t_ng, carry.t),
+            has_rates=rates_ok,
+        )
+        out = (
+            jnp.where(converged, q, nan),
+            jnp.where(regular, q_dot, nan),
+            jnp.where(regular, q_ddot, nan),
+            sol.status,
+            iterations,
+            sol.residual_norm,
+            rcond,
+            ~regular,
+        )
+        return new_carry, out
+
+    zeros = jnp.zeros_like(q0)
+    init = _Carry(jax.lax.stop_gradient(q0), zeros, zeros, jax.lax.stop_gradient(times[0]),
+                  jnp.zeros((), bool))
+    _, (q, q_dot, q_ddot, status, iterations, residual, rcond, locked) = jax.lax.scan(
+        step, init, times)
+    any_lock = jnp.any(locked)
+    first = jnp.argmax(locked).astype(jnp.int32)
+    lock_index = jnp.where(any_lock, first, jnp.int32(-1))
+    lock_time = jnp.where(any_lock, times[first], nan)
+    return KinematicAnalysis(times, q, q_dot, q_ddot, status, iterations, residual, rcond,
+                             locked, lock_index, lock_time)
+
+
+@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped", "predictor"))
+def _analysis_jit(cons, q0, times, params, atol, rtol, max_iter, damped, predictor,
+                  singular_tol):
+    atol, rtol = _resolve_tolerances(q0.dtype, atol, rtol)
+    singular_tol = jnp.asarray(singular_tol, q0.dtype)
+    return _sweep(cons, q0, times, params, atol, rtol, max_iter, damped, predictor,
+                  singular_tol)
+
+
+def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=None,
+                       max_iter: int = 50, damped: bool = False, predictor: str = "quadratic",
+                       singular_tol=None) -> KinematicAnalysis:
+    """Positions, velocities and accelerations of a driven mechanism at a sequence of times.
+
+    At each time the positions are solved by Newton-Raphson (:func:`jaxmb.solve`), warm-started
+    from the previous time's solution, so the mechanism stays on the assembly branch that
+    ``q0`` leads to; then the velocities (C_q q_dot = nu) and accelerations
+    (C_q q_ddot = gamma). The whole sweep is one jit-compiled ``lax.scan``.
+
+    Args:
+      fn_or_cons: ``fn(q, t)`` / ``fn(q, t, params)`` or a :class:`jaxmb.Constraints`; for a
+        unique motion the equations must fix every coordinate (as many independent equations
+        as coordinates, drivers included). Redundant consistent equations (m > n) are solved
+        by least squares.
+      q0: initial guess at ``times[0]``, shape ``(n,)``; its dtype sets the precision. It need
+        not be exact: the first time is solved from it, and its assembly branch is followed.
+      times: 1-D array of N >= 1 times, usually increasing; steps need not be uniform.
+      params: pytree passed to ``fn`` (omit for ``fn(q, t)``).
+      atol, rtol, max_iter, damped: passed to each time's Newton solve (see
+        :func:`jaxmb.solve`).
+      predictor: the starting guess at each time after the first: ``"quadratic"`` (the
+        default: the previous solution extrapolated with its velocity and acceleration,
+        q + q_dot dt + q_ddot dt^2 / 2), ``"linear"`` (q + q_dot dt) or ``"none"`` (the
+        previous solution). If an extrapolated guess fails, Newton is retried from the
+        previous solution. Extrapolation cuts Newton to two or three iterations and, near a
+        toggle position, keeps the guess on its branch.
+      singular_tol: a converged time counts as locked when the reciprocal condition number of
+        the equilibrated C_q is below this; ``None`` uses ``eps ** (1/3)`` of q0's dtype
+        (float64: 6e-6; see :func:`default_singular_tol`).
+
+    Returns:
+      :class:`KinematicAnalysis` with ``q``, ``q_dot``, ``q_ddot`` of shape ``(N, n)``, a
+      Newton ``status`` per time, and ``lock_index`` / ``lock_time``: the first time at which
+      the position solve fails (``MAX_ITERATIONS``, ``SINGULAR_JACOBIAN``, ``NONFINITE``:
+      the drivers ask for a configuration the mechanism cannot reach) or C_q is numerically
+      singular. Such a lock is reported, not hidden: the locked rows hold NaN, and the sweep
+      carries on from the last converged configuration (it may reassemble later, possibly on
+      another branch). ``res.summary()`` explains it in words.
+
+    Transformations:
+      * Works inside ``jax.jit``.
+      * Batches through ``jax.vmap``: over parameter sets,
+        ``jax.vmap(lambda p: kinematic_analysis(cons, q0, times, p))(batched_params)``
+        (a pytree of arrays with a leading batch axis), or over initial configurations
+        (``in_axes`` on ``q0``, e.g. the two assembly modes of a four-bar). Each trajectory
+        keeps its own statuses and lock time.
+      * Differentiable (``jax.jacfwd``, ``jax.grad``) with respect to ``params`` and
+        ``times``: each position's derivative follows the implicit function theorem at that
+        time's solution, and the velocities and accelerations differentiate through it. The
+        derivatives are zero at locked times (they do not exist there), so a gradient of a
+        trajectory that locks late is not spoiled by the lock.
+    """
+    cons = as_constraints(fn_or_cons)
+    q0 = _prepare_q(q0, "q0")
+    times = jnp.asarray(times)
+    if times.ndim != 1 or times.shape[0] < 1:
+        raise ValueError(f"times must be a 1-D array of at least one time, got shape "
+                         f"{times.shape}")
+    times = times.astype(q0.dtype)
+    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 0:
+        raise ValueError(f"max_iter must be a non-negative int, got {max_iter!r}")
+    if predictor not in _PREDICTORS:
+        raise ValueError(f"predictor must be one of {_PREDICTORS}, got {predictor!r}")
+    for name, v in (("atol", atol), ("rtol", rtol), ("singular_tol", singular_tol)):
+        if v is not None and isinstance(v, (int, float, np.floating, np.integer)) and not v >= 0:
+            raise ValueError(f"{name} must be a number >= 0 or None, got {v!r}")
+    if singular_tol is None:
+        singular_tol = default_singular_tol(q0.dtype)
+    return _analysis_jit(cons, q0, times, params, atol, rtol, int(max_iter), bool(damped),
+                         predictor, singular_tol)
