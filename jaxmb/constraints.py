@@ -351,13 +351,14 @@ class Constraints:
         - ``q``, ``t`` or ``params`` contain NaN or inf;
         - fn returns a shape other than ``(m,)`` (a scalar, a 2-D array, or, when ``m`` is
           given, the wrong number of equations);
-        - fn returns a dtype other than q's (an integer or complex result, or float32 from a
-          float64 q, which silently loses precision);
+        - fn returns a floating dtype other than q's (float32 from a float64 q silently loses
+          precision);
         - C, C_q or C_t is not finite at q (for instance sqrt(z) at z < 0 gives NaN, and at
           z = 0 an infinite derivative).
 
-        Structural errors (wrong number of arguments, q not 1-D) raise as they would under
-        ``jit``. Returns ``self``, so ``cons = Constraints(fn).check(q0)`` reads naturally.
+        Structural errors (wrong number of arguments, q not 1-D, an integer or complex
+        result) raise ``TypeError``/``ValueError`` as they would under ``jit``. Returns
+        ``self``, so ``cons = Constraints(fn).check(q0)`` reads naturally.
         """
         if _is_tracer((q, t, params)):
             raise TypeError(
