@@ -7,6 +7,13 @@ names of its coordinates (in order) and its parameters::
     sol = jaxmb.solve(m.constraints, m.q0, params=m.params)
 """
 
+from ._built import four_bar_built as four_bar_built
+from ._built import four_bar_mechanism as four_bar_mechanism
+from ._built import slider_crank_built as slider_crank_built
+from ._built import slider_crank_mechanism as slider_crank_mechanism
+from ._built import spatial_slider_crank as spatial_slider_crank
+from ._built import spatial_slider_crank_closed_form as spatial_slider_crank_closed_form
+from ._built import spatial_slider_crank_mechanism as spatial_slider_crank_mechanism
 from ._model import Model as Model
 from ._planar import closed_chain as closed_chain
 from ._planar import four_bar as four_bar
@@ -21,10 +28,17 @@ __all__ = [
     "Model",
     "closed_chain",
     "four_bar",
+    "four_bar_built",
     "four_bar_closed_form",
+    "four_bar_mechanism",
     "seed_task3",
     "seed_task3_closed_form",
     "seed_task4",
     "slider_crank",
+    "slider_crank_built",
     "slider_crank_closed_form",
+    "slider_crank_mechanism",
+    "spatial_slider_crank",
+    "spatial_slider_crank_closed_form",
+    "spatial_slider_crank_mechanism",
 ]

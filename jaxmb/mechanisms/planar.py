@@ -1,0 +1,269 @@
+"""Planar joints and drivers: each function returns a :class:`~jaxmb.mechanisms.Joint`.
+
+Every planar body has three coordinates ``(x, y, theta)``: the global position of its reference
+point and the angle of its x axis from the global x axis (radians, counter-clockwise). A
+body-fixed point ``s = (s_x, s_y)`` (in the body's frame) sits at ``P = r + A(theta) s`` with
+``A(theta) = [[cos, -sin], [sin, cos]]``. The ground (``mech.ground``) is the global frame:
+its points are global points.
+
+Geometric arguments (points, axes, lengths, angles) are numbers, or :func:`param` expressions /
+callables of ``params``, read when the constraints are evaluated (so they can be
+differentiated). Drivers take a number (a constant), a ``Param``, or a function ``f(t)`` or
+``f(t, params)`` that jax can trace.
+
+============================  =====  ============================================================
+block                         rows   equations
+============================  =====  ============================================================
+``ground(b, x, y, theta)``    3      ``[x_b - x, y_b - y, theta_b - theta]``: b fixed in place
+``revolute(i, j, s_i, s_j)``  2      ``P_i - P_j``: the two points coincide
+``translational(...)``        2      ``n_i . (P_j - P_i)``, ``theta_j - theta_i - angle``
+``distance(...)``             1      ``|P_j - P_i|^2 - length^2``
+``point_on_line(...)``        1      ``n_i . (P_j - P_i)``: P_j on the line of axis_i through P_i
+``angle_driver(b, f)``        1      ``theta_b - f(t)``
+``relative_angle_driver``     1      ``theta_j - theta_i - f(t)``
+``coordinate_driver(b, c, f)``1      ``q_c - f(t)`` for c in ``"x"``, ``"y"``, ``"theta"``
+``distance_driver(...)``      1      ``|P_j - P_i|^2 - f(t)^2``
+``translation_driver(...)``   1      ``u_i . (P_j - P_i) - f(t)``
+============================  =====  ============================================================
+
+``n_i = A_i R90 u_i`` is the unit normal of the body-fixed axis ``u_i`` of body i
+(``R90 u = (-u_y, u_x)``).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._assembly import (
+    Joint,
+    check_bodies,
+    driver_function,
+    driver_value,
+    label,
+    scalar,
+    unit_vector,
+    vector,
+)
+from ._assembly import param as param
+
+__all__ = [
+    "angle_driver",
+    "coordinate_driver",
+    "distance",
+    "distance_driver",
+    "ground",
+    "param",
+    "point",
+    "point_on_line",
+    "relative_angle_driver",
+    "revolute",
+    "translation_driver",
+    "translational",
+]
+
+_COORDS = ("x", "y", "theta")
+
+
+def point(qb, s):
+    """Global position ``r + A(theta) s`` of the body-fixed point ``s`` of a body with
+    coordinates ``qb = (x, y, theta)``."""
+    x, y, th = qb[0], qb[1], qb[2]
+    c, sn = jnp.cos(th), jnp.sin(th)
+    return jnp.stack([x + c * s[0] - sn * s[1], y + sn * s[0] + c * s[1]])
+
+
+def _rotate(qb, v):
+    c, sn = jnp.cos(qb[2]), jnp.sin(qb[2])
+    return jnp.stack([c * v[0] - sn * v[1], sn * v[0] + c * v[1]])
+
+
+def _normal_local(u):
+    return jnp.stack([-u[1], u[0]])
+
+
+def _moving(builder, body):
+    check_bodies(builder, "planar", body)
+    if body.is_ground:
+        raise ValueError(f"{builder} drives a moving body; the ground does not move")
+
+
+def ground(body, x=0.0, y=0.0, theta=0.0) -> Joint:
+    """Fix a body in place: ``[x_b - x, y_b - y, theta_b - theta]`` (3 rows).
+
+    For models that treat the ground as a body in q (as many textbooks do); otherwise use
+    ``mech.ground``, which has no coordinates.
+    """
+    _moving("ground", body)
+    rx, ry, rt = scalar(x, "ground: x"), scalar(y, "ground: y"), scalar(theta, "ground: theta")
+
+    def fn(coords, t, params, dtype):
+        (qb,) = coords
+        target = jnp.stack([rx(params, dtype), ry(params, dtype), rt(params, dtype)])
+        return qb - target
+
+    return Joint(label("ground", body), (body,), 3, fn, ("x", "y", "theta"), "planar")
+
+
+def revolute(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0)) -> Joint:
+    """Revolute (pin) joint: point ``s_i`` of body i and ``s_j`` of body j coincide.
+
+    ``P_i - P_j`` (2 rows). For a pin to the ground, pass ``mech.ground`` with ``s`` the
+    global position of the pin.
+    """
+    check_bodies("revolute", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "revolute: s_i"), vector(s_j, 2, "revolute: s_j")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        return point(qi, ri(params, dtype)) - point(qj, rj(params, dtype))
+
+    return Joint(label("revolute", body_i, body_j), (body_i, body_j), 2, fn, ("x", "y"),
+                 "planar")
+
+
+def translational(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0),
+                  angle=0.0) -> Joint:
+    """Translational (prismatic) joint: body j slides along the axis ``axis_i`` of body i.
+
+    Rows: ``n_i . (P_j - P_i)`` (point ``s_j`` of j stays on the line through ``s_i`` along
+    ``axis_i``; ``n_i`` its unit normal) and ``theta_j - theta_i - angle`` (no relative
+    rotation; ``angle`` is the fixed relative angle, default 0).
+    """
+    check_bodies("translational", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "translational: s_i"), vector(s_j, 2, "translational: s_j")
+    u = unit_vector(axis_i, 2, "translational: axis_i")
+    a0 = scalar(angle, "translational: angle")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        n = _rotate(qi, _normal_local(u(params, dtype)))
+        return jnp.stack([n @ d, qj[2] - qi[2] - a0(params, dtype)])
+
+    return Joint(label("translational", body_i, body_j), (body_i, body_j), 2, fn,
+                 ("normal", "angle"), "planar")
+
+
+def distance(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), length=1.0) -> Joint:
+    """Distance constraint (a massless link between two pins): ``|P_j - P_i|^2 - length^2``.
+
+    One row; the squared form is smooth everywhere, but its gradient vanishes where the two
+    points coincide, so it suits lengths well above zero.
+    """
+    check_bodies("distance", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "distance: s_i"), vector(s_j, 2, "distance: s_j")
+    L = scalar(length, "distance: length")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        ell = L(params, dtype)
+        return jnp.stack([d @ d - ell * ell])
+
+    return Joint(label("distance", body_i, body_j), (body_i, body_j), 1, fn, ("length",),
+                 "planar")
+
+
+def point_on_line(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0)) -> Joint:
+    """Point ``s_j`` of body j stays on the line of body i through ``s_i`` along ``axis_i``:
+    ``n_i . (P_j - P_i)`` (one row; body j may rotate freely, unlike :func:`translational`)."""
+    check_bodies("point_on_line", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "point_on_line: s_i"), vector(s_j, 2, "point_on_line: s_j")
+    u = unit_vector(axis_i, 2, "point_on_line: axis_i")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        n = _rotate(qi, _normal_local(u(params, dtype)))
+        return jnp.stack([n @ d])
+
+    return Joint(label("point_on_line", body_i, body_j), (body_i, body_j), 1, fn, ("normal",),
+                 "planar")
+
+
+def angle_driver(body, f) -> Joint:
+    """Absolute angle driver: ``theta_b - f(t)`` (e.g. ``lambda t: omega * t``)."""
+    _moving("angle_driver", body)
+    g = driver_function(f, "angle_driver")
+
+    def fn(coords, t, params, dtype):
+        (qb,) = coords
+        return jnp.stack([qb[2] - driver_value(g, t, params, dtype)])
+
+    return Joint(label("angle_driver", body), (body,), 1, fn, ("driver",), "planar")
+
+
+def relative_angle_driver(body_i, body_j, f) -> Joint:
+    """Relative angle driver: ``theta_j - theta_i - f(t)`` (a motor at a revolute joint)."""
+    check_bodies("relative_angle_driver", "planar", body_i, body_j)
+    g = driver_function(f, "relative_angle_driver")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        return jnp.stack([qj[2] - qi[2] - driver_value(g, t, params, dtype)])
+
+    return Joint(label("relative_angle_driver", body_i, body_j), (body_i, body_j), 1, fn,
+                 ("driver",), "planar")
+
+
+def coordinate_driver(body, coordinate, f) -> Joint:
+    """Coordinate driver: ``q_c - f(t)`` for ``coordinate`` ``"x"``, ``"y"`` or ``"theta"``
+    (or its index 0, 1, 2) of the body's reference point / angle."""
+    _moving("coordinate_driver", body)
+    k = _coordinate_index(coordinate, _COORDS, "coordinate_driver")
+    g = driver_function(f, "coordinate_driver")
+
+    def fn(coords, t, params, dtype):
+        (qb,) = coords
+        return jnp.stack([qb[k] - driver_value(g, t, params, dtype)])
+
+    return Joint(f"coordinate_driver({body.name}.{_COORDS[k]})", (body,), 1, fn, ("driver",),
+                 "planar")
+
+
+def distance_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), f=1.0) -> Joint:
+    """Distance driver (a linear actuator between two pins): ``|P_j - P_i|^2 - f(t)^2``."""
+    check_bodies("distance_driver", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "distance_driver: s_i"), vector(s_j, 2, "distance_driver: s_j")
+    g = driver_function(f, "distance_driver")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        ell = driver_value(g, t, params, dtype)
+        return jnp.stack([d @ d - ell * ell])
+
+    return Joint(label("distance_driver", body_i, body_j), (body_i, body_j), 1, fn,
+                 ("driver",), "planar")
+
+
+def translation_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0),
+                       f=0.0) -> Joint:
+    """Translation driver along a slide: ``u_i . (P_j - P_i) - f(t)``, with ``u_i`` the unit
+    axis ``axis_i`` of body i (drives the stroke of a :func:`translational` joint)."""
+    check_bodies("translation_driver", "planar", body_i, body_j)
+    ri = vector(s_i, 2, "translation_driver: s_i")
+    rj = vector(s_j, 2, "translation_driver: s_j")
+    u = unit_vector(axis_i, 2, "translation_driver: axis_i")
+    g = driver_function(f, "translation_driver")
+
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        return jnp.stack([_rotate(qi, u(params, dtype)) @ d
+                          - driver_value(g, t, params, dtype)])
+
+    return Joint(label("translation_driver", body_i, body_j), (body_i, body_j), 1, fn,
+                 ("driver",), "planar")
+
+
+def _coordinate_index(coordinate, names, builder):
+    if isinstance(coordinate, str):
+        if coordinate not in names:
+            raise ValueError(f"{builder}: coordinate must be one of {names}, got {coordinate!r}")
+        return names.index(coordinate)
+    if isinstance(coordinate, int) and not isinstance(coordinate, bool) and \
+            0 <= coordinate < len(names):
+        return coordinate
+    raise ValueError(f"{builder}: coordinate must be one of {names} or an index 0..{len(names) - 1}"
+                     f", got {coordinate!r}")
