@@ -5,10 +5,15 @@ every term of kinematic analysis from it and solves positions with a jit-compile
 Newton-Raphson over batches of initial guesses.
 """
 
+from . import mechanisms as mechanisms
 from . import models as models
 from . import rotations as rotations
 from .constraints import Constraints as Constraints
 from .constraints import degrees_of_freedom as degrees_of_freedom
+from .kinematics import KinematicAnalysis as KinematicAnalysis
+from .kinematics import accelerations as accelerations
+from .kinematics import kinematic_analysis as kinematic_analysis
+from .kinematics import velocities as velocities
 from .newton import Solution as Solution
 from .newton import Status as Status
 from .newton import default_tolerances as default_tolerances
@@ -20,13 +25,18 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Constraints",
+    "KinematicAnalysis",
     "Solution",
     "Status",
+    "accelerations",
     "default_tolerances",
     "degrees_of_freedom",
+    "kinematic_analysis",
+    "mechanisms",
     "models",
     "rotations",
     "solve",
     "solve_batch",
     "unique_solutions",
+    "velocities",
 ]

@@ -260,11 +260,11 @@ def test_gradient_with_respect_to_a_link_length():
 
 def test_gradient_stays_finite_when_the_trajectory_locks():
     m = models.slider_crank()
-    times = np.linspace(0.0, 1.0, 201)
+    q0 = models.slider_crank_closed_form(0.0, 0.5, 0.3)
 
-    def loss(rod):
-        res = jaxmb.kinematic_analysis(m.constraints, models.slider_crank_closed_form(0, 0.5, 0.3),
-                                       times, dict(m.params, crank=0.5, rod=rod))
+    def loss(rod):  # the grid and params layout of _x3: the compiled derivatives are reused
+        res = jaxmb.kinematic_analysis(m.constraints, q0, TIMES_TURN,
+                                       dict(m.params, crank=0.5, rod=rod))
         return jnp.sum(jnp.where(res.ok[:, None], res.q_dot, 0.0) ** 2)
 
     g = jax.grad(loss)(0.3)
