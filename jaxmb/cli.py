@@ -1,8 +1,10 @@
 """The ``jaxmb`` command line.
 
 ``jaxmb demo`` reproduces the seed assignment (all four tasks) through the library, then solves
-the seed's task 4 system from a large batch of random initial guesses. The CLI runs in float64
-(it enables ``jax_enable_x64`` for its own process; importing jaxmb never does).
+the seed's task 4 system from a large batch of random initial guesses. ``jaxmb analyze MODEL``
+runs a kinematic analysis over time and writes a CSV and a plot (``jaxmb._cli_analyze``). The
+CLI runs in float64 (it enables ``jax_enable_x64`` for its own process; importing jaxmb never
+does).
 """
 
 from __future__ import annotations
@@ -13,12 +15,16 @@ import time
 
 import numpy as np
 
+from ._cli_analyze import add_parser as add_analyze_parser
+
 _DESCRIPTION = """\
 jaxmb: exact, batched, differentiable multibody kinematics from one constraint function.
 
 Commands:
   demo    reproduce the seed assignment (Euler angles, Euler parameters, constraint
           derivatives, Newton-Raphson) and solve a batch of 100,000 initial guesses
+  analyze drive a mechanism through time: positions, velocities and accelerations to a
+          CSV file and a plot, with a summary (and the time of any lock)
 Run 'jaxmb COMMAND --help' for the options of a command.
 """
 
@@ -205,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0,
                       help="NumPy seed of the random guesses (default 0)")
     demo.set_defaults(func=_demo)
+    add_analyze_parser(sub)
     return parser
 
 
