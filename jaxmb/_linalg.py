@@ -109,19 +109,40 @@ def solve(fac: Factors, r, solver: str):
     return jnp.where(singular, jnp.zeros_like(dq), dq), singular
 
 
-def lstsq_step(J, r, tol):
-    """Least-squares / minimum-norm step -pinv(J) r by SVD with a dtype-aware cut-off.
+def svd(J):
+    """Thin SVD of one Jacobian, (U, s, Vt)."""
+    return jnp.linalg.svd(J, full_matrices=False)
 
-    The Jacobian counts as singular only when it is rank deficient *and* the linearised
-    equations J dq = -r cannot be met (the step leaves a residual above ``tol``).
+
+def svd_lanes(J):
+    """Thin SVDs of a stack of Jacobians, one LAPACK call per matrix (``lax.map``).
+
+    Not one batched call: on the CPU, jaxlib spreads a batched SVD over the intra-op thread
+    pool, and with several host devices running at once (``--xla_force_host_platform_device_
+    count``) those pool tasks starve each other and the computation deadlocks (jax 0.10.2).
+    One matrix per call never enters the pool. It also keeps the arithmetic of a lane the same
+    whatever the chunk shape or device count.
+    """
+    return jax.lax.map(svd, J)
+
+
+def lstsq_step(J, usv, r, tol):
+    """Least-squares / minimum-norm step -pinv(J) r from the SVD ``usv`` of J.
+
+    For m > n this is a Gauss-Newton step, for m < n the minimum-norm step; singular values
+    below ``max(m, n) * eps * s_max`` are dropped. The Jacobian counts as singular only when it
+    is rank deficient *and* the linearised equations J dq = -r cannot be met (the step leaves a
+    residual above ``tol``).
     """
     m, n = J.shape
     eps = jnp.finfo(J.dtype).eps
-    U, s, Vt = jnp.linalg.svd(J, full_matrices=False)
+    U, s, Vt = usv
     keep = s > max(m, n) * eps * s[0]
     s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-    dq = -(Vt.T @ (s_inv * (U.T @ r)))
+    # Products as broadcast-and-sum rather than dot: XLA:CPU may pick another dot kernel (and
+    # summation order) for another program shape, this keeps a lane's bits the same.
+    dq = -jnp.sum(Vt * (s_inv * jnp.sum(U * r[:, None], axis=0))[:, None], axis=0)
     rank_deficient = jnp.sum(keep) < min(m, n)
-    lin_res = jnp.max(jnp.abs(J @ dq + r))
+    lin_res = jnp.max(jnp.abs(jnp.sum(J * dq[None, :], axis=1) + r))
     singular = rank_deficient & ~(lin_res <= tol)
     return jnp.where(singular, jnp.zeros_like(dq), dq), singular

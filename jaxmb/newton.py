@@ -200,7 +200,8 @@ def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_fini
 
     r_safe = jnp.where(finite, r, 0.0)
     if cfg.solver == "lstsq":
-        dq, singular = _linalg.lstsq_step(keep, r_safe, tol)
+        J, usv = keep
+        dq, singular = _linalg.lstsq_step(J, usv, r_safe, tol)
     else:
         dq, singular = _linalg.solve(keep, r_safe, cfg.solver)
     q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
@@ -238,17 +239,19 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
     def f(q):
         return cons._call(q, t, params)
 
-    q0 = state.q[0]
-    keep0, scale0, fin0 = jax.eval_shape(lambda q: _refresh(f, cfg.solver, q), q0)
-    zeros = lambda s: jnp.zeros(s.shape, s.dtype)  # noqa: E731
     B = state.q.shape[0]
-    lanes = lambda s: jnp.zeros((B,) + s.shape, s.dtype)  # noqa: E731
-    keep = jax.tree_util.tree_map(lanes, keep0)
-    scale = lanes(scale0)
-    j_finite = jnp.ones((B,), bool)
-    del zeros, fin0
+    _refresh_lanes = jax.vmap(lambda q: _refresh(f, cfg.solver, q))
 
-    refresh_all = jax.vmap(lambda q: _refresh(f, cfg.solver, q))
+    def refresh_all(q):
+        keep, scale, finite = _refresh_lanes(q)
+        if cfg.solver == "lstsq":
+            keep = (keep, _linalg.svd_lanes(keep))
+        return keep, scale, finite
+
+    keep0, scale0, _ = jax.eval_shape(refresh_all, state.q)
+    keep = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), keep0)
+    scale = jnp.zeros(scale0.shape, scale0.dtype)
+    j_finite = jnp.ones((B,), bool)
     update_all = jax.vmap(functools.partial(_lane_update, f, cfg, atol, rtol))
 
     def active_of(st):
@@ -482,8 +485,9 @@ def _is_traced(*trees):
 def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                 max_iter: int = 50, damped: bool = False, jacobian_every: int | None = None,
                 linear_solver: str = "auto", chunk_size: int | None = None,
-                memory_budget: int | None = None, progress=False):
+                memory_budget: int | None = None, progress=False, devices=None):
     cons = as_constraints(fn_or_cons)
+    mesh, out_sharding = _resolve_devices(devices, q0s)
     if _is_traced(q0s, t, params):
         # Inside a user's jit / grad: one traced vmap (runs every guess to the slowest one).
         q0s = _prepare(q0s, batched=True)
@@ -519,22 +523,36 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                    np.full(B, _RUNNING, np.int32), np.full(B, np.inf, dtype),
                    np.zeros(B, dtype))
     pending = np.arange(B)
+    n_dev = 1 if mesh is None else mesh.devices.size
     for k_stop in _stages(cfg.max_iter):
         if pending.size == 0:
             break
-        size = chunk_size if pending.size > _SMALL_CHUNK else min(_SMALL_CHUNK, chunk_size)
+        # Few guesses left: one small chunk on one device; otherwise chunk_size lanes per
+        # device, each device running its own loop (so its stragglers are its own).
+        few = pending.size <= _SMALL_CHUNK * n_dev
+        per_device = min(_SMALL_CHUNK, chunk_size) if few else chunk_size
+        sharded = mesh is not None and not few
+        size = per_device * n_dev if sharded else per_device
         outs = []
         for lo in range(0, pending.size, size):
             idx = pending[lo:lo + size]
             chunk = _gather(state, idx, size)
-            outs.append((idx, _segment_jit(cons, cfg, chunk, t, params, atol, rtol,
-                                           np.int32(k_stop))))
+            if sharded:
+                out = _segment_sharded(cons, cfg, mesh, _put_sharded(chunk, mesh), t, params,
+                                       atol, rtol, np.int32(k_stop))
+            else:
+                out = _segment_jit(cons, cfg, chunk, t, params, atol, rtol, np.int32(k_stop))
+            outs.append((idx, out))
         for i, (idx, out) in enumerate(outs):
             _scatter(state, idx, out)
             report(k_stop, i + 1, len(outs), state.status)
         pending = pending[state.status[pending] == _RUNNING]
-    return Solution(jnp.asarray(state.q), jnp.asarray(state.status), jnp.asarray(state.k),
-                    jnp.asarray(state.residual_norm), jnp.asarray(state.step_norm))
+    fields = [state.q, state.status, state.k, state.residual_norm, state.step_norm]
+    if out_sharding is not None:
+        q_sharding, lane_sharding = out_sharding
+        return Solution(jax.device_put(fields[0], q_sharding),
+                        *(jax.device_put(f, lane_sharding) for f in fields[1:]))
+    return Solution(*(jnp.asarray(f) for f in fields))
 
 
 solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
@@ -561,7 +579,81 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
         default chunk size from the sizes of C and C_q.
       progress: ``True`` prints progress to stderr when a batch runs longer than 2 s; or a
         callable ``progress(done, total)`` called after each chunk.
+      devices: ``None`` (one device, or the devices ``q0s`` is already sharded over), ``"all"``
+        (``jax.devices()``), or a list of devices. The guesses are spread over the devices,
+        ``chunk_size`` lanes per device per call, each device iterating on its own lanes; a
+        batch that does not divide evenly is padded and the padding removed. Statuses and
+        iteration counts equal the single-device run's; the floats are bit for bit the same
+        unless XLA compiles a dot product inside ``fn`` differently for the sharded program
+        (then they agree to a few ulps). A ``q0s`` that is a sharded ``jax.Array`` gives
+        results with the same sharding.
     """
+
+
+_BATCH_AXIS = "batch"
+
+
+def _resolve_devices(devices, q0s):
+    """(mesh over the devices to use or None, (q sharding, per-lane sharding) to return or None).
+
+    ``devices=None`` uses the sharding of ``q0s`` when it is a ``jax.Array`` spread over several
+    devices (and returns results with the same sharding), and one device otherwise.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if devices is None:
+        sharding = getattr(q0s, "sharding", None)
+        if not isinstance(q0s, jax.Array) or _is_traced(q0s) or sharding is None \
+                or len(sharding.device_set) < 2:
+            return None, None
+        if isinstance(sharding, NamedSharding):
+            devs = list(sharding.mesh.devices.flat)
+            spec = sharding.spec
+            lane = NamedSharding(sharding.mesh, PartitionSpec(spec[0] if len(spec) else None))
+        else:
+            devs = sorted(sharding.device_set, key=lambda d: d.id)
+            lane = None
+        mesh = Mesh(np.array(devs), (_BATCH_AXIS,))
+        if lane is None:
+            lane = NamedSharding(mesh, PartitionSpec(_BATCH_AXIS))
+        return mesh, (sharding, lane)
+    if isinstance(devices, str):
+        if devices != "all":
+            raise ValueError(f"devices must be None, 'all' or a list of jax devices, got "
+                             f"{devices!r}")
+        devs = jax.devices()
+    else:
+        devs = list(devices)
+        if not devs or not all(isinstance(d, jax.Device) for d in devs):
+            raise ValueError(f"devices must be None, 'all' or a non-empty list of jax devices "
+                             f"(e.g. jax.devices()), got {devices!r}")
+        if len({d.id for d in devs}) != len(devs):
+            raise ValueError("devices lists the same device twice")
+    return Mesh(np.array(devs), (_BATCH_AXIS,)), None
+
+
+def _put_sharded(chunk, mesh):
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    def put(a):
+        spec = PartitionSpec(_BATCH_AXIS, *([None] * (a.ndim - 1)))
+        return jax.device_put(a, NamedSharding(mesh, spec))
+
+    return _State(*(put(a) for a in chunk))
+
+
+@functools.partial(jax.jit, static_argnames=("cons", "cfg", "mesh"))
+def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, k_stop):
+    """_run_lanes on every device's share of the lanes, each device with its own loop."""
+    from jax.sharding import PartitionSpec
+
+    specs = _State(*(PartitionSpec(_BATCH_AXIS, *([None] * (a.ndim - 1))) for a in state))
+
+    def local(st):
+        return _run_lanes(cons, cfg, st, t, params, atol, rtol, k_stop)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(specs,), out_specs=specs,
+                         check_vma=False)(state)
 
 
 def _stages(max_iter):

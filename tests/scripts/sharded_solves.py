@@ -1,0 +1,127 @@
+"""Run by tests/test_sharding.py in a fresh process with 4 forced CPU devices.
+
+Prints one line per check, "ok <name>" or "FAIL <name>: <why>", and exits 1 on any failure.
+"""
+
+import os
+import sys
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+import jaxmb  # noqa: E402
+
+failures = []
+
+
+def check(name, cond, why=""):
+    print(("ok " if cond else "FAIL ") + name + ("" if cond else f": {why}"), flush=True)
+    if not cond:
+        failures.append(name)
+
+
+def same(a, b):
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+def same_to_rounding(a, b):
+    """Statuses and iteration counts exactly, floats to a few ulps.
+
+    For the redundant four-bar, XLA:CPU compiles the model's own dot product differently in the
+    sharded program, so the last bits of q may differ; everything else is bit for bit.
+    """
+    exact = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                ((a.status, b.status), (a.iterations, b.iterations)))
+    close = all(np.allclose(np.asarray(x), np.asarray(y), rtol=1e-13, atol=1e-14,
+                            equal_nan=True)
+                for x, y in ((a.q, b.q), (a.residual_norm, b.residual_norm)))
+    return exact and close
+
+
+assert len(jax.devices()) == 4, jax.devices()
+rng = np.random.default_rng(0)
+
+
+def wobbly(q, t, p):
+    # a system the library has never seen: two coupled transcendental equations
+    x, y = q
+    return jnp.stack([jnp.sin(x) + p["a"] * y**3 - 0.3 * t, jnp.exp(0.1 * x) - y - p["b"]])
+
+
+cases = {
+    "seed_task4": (
+        jaxmb.models.seed_task4(),
+        lambda B: np.column_stack([rng.uniform(-10, 10, B), rng.uniform(-np.pi, np.pi, B)]),
+        {},
+    ),
+    "wobbly": (
+        jaxmb.models.Model(
+            jaxmb.Constraints(wobbly), np.zeros(2), ("x", "y"), {"a": 0.7, "b": 0.2}
+        ),
+        lambda B: rng.normal(size=(B, 2)) * 3,
+        {},
+    ),
+    "slider_crank_chord": (
+        jaxmb.models.slider_crank(),
+        lambda B: jaxmb.models.slider_crank().q0 + 0.05 * rng.normal(size=(B, 9)),
+        {"jacobian_every": 2},
+    ),
+    "four_bar_redundant": (
+        jaxmb.models.four_bar(redundant=True),
+        lambda B: jaxmb.models.four_bar().q0 + 0.1 * rng.normal(size=(B, 9)),
+        {},
+    ),
+}
+
+for name, (model, guesses, opts) in cases.items():
+    B = 1003 if name != "four_bar_redundant" else 301  # does not divide by 4
+    q0s = guesses(B)
+    q0s[7] = np.nan  # a bad guess in the middle of a shard
+    ref = jaxmb.solve_batch(model.constraints, q0s, 0.1, model.params, chunk_size=64, **opts)
+    for devices in ("all", jax.devices()[:2], jax.devices()[1:4]):
+        got = jaxmb.solve_batch(
+            model.constraints, q0s, 0.1, model.params, chunk_size=64, devices=devices, **opts
+        )
+        label = devices if isinstance(devices, str) else f"{len(devices)} devices"
+        if name == "four_bar_redundant":
+            check(f"{name} {label}: equal to one device (to rounding)",
+                  same_to_rounding(ref, got))
+        else:
+            check(f"{name} {label}: equal to one device", same(ref, got))
+        check(f"{name} {label}: shapes unpadded", got.q.shape == (B, q0s.shape[1]))
+    check(f"{name}: the NaN guess is NONFINITE", int(ref.status[7]) == jaxmb.Status.NONFINITE)
+
+# an input that is already sharded keeps its sharding
+model = jaxmb.models.seed_task4()
+mesh = jax.make_mesh((4,), ("guesses",))
+q0s = np.column_stack([rng.uniform(-10, 10, 4096), rng.uniform(-np.pi, np.pi, 4096)])
+sharded = jax.device_put(q0s, NamedSharding(mesh, P("guesses", None)))
+got = jaxmb.solve_batch(model.constraints, sharded, params=model.params, chunk_size=64)
+ref = jaxmb.solve_batch(model.constraints, q0s, params=model.params, chunk_size=64)
+check(
+    "sharded input: q keeps its sharding", got.q.sharding == sharded.sharding, str(got.q.sharding)
+)
+check(
+    "sharded input: status sharded over the same devices",
+    got.status.sharding.device_set == sharded.sharding.device_set,
+)
+check("sharded input: equal to one device", same(ref, got))
+
+try:
+    jaxmb.solve_batch(model.constraints, q0s, params=model.params, devices="some")
+    check("bad devices raise", False, "no error")
+except ValueError as err:
+    check("bad devices raise", "devices must be" in str(err), str(err))
+
+sys.exit(1 if failures else 0)
