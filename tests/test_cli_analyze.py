@@ -60,6 +60,19 @@ def check_slider_crank_csv(path, t_end, steps):
         np.testing.assert_allclose(table[:, col[n + "_ddot"]], a[:, k], atol=1e-9, err_msg=n)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def installed_command(tmp_path_factory):
+    """The command as a user runs it, in a subprocess started before the in-process tests so
+    that it runs beside them; test_installed_command_writes_float64_csv collects it."""
+    out = tmp_path_factory.mktemp("cli") / "run.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxmb", "analyze", "slider-crank",
+                             "--t-end", "0.5", "--steps", "10", "--csv", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    yield proc, out
+    if proc.poll() is None:
+        proc.kill()
+
+
 def test_csv_and_plot_of_the_slider_crank(tmp_path, capsys):
     out, png = tmp_path / "out.csv", tmp_path / "out.png"
     # 200 steps over 1 s: the time grid of tests/test_kinematics.py, so the sweep compiled
@@ -77,15 +90,6 @@ def test_csv_and_plot_of_the_slider_crank(tmp_path, capsys):
 
     h, w = matplotlib.image.imread(png).shape[:2]
     assert w > 600 and h > 600
-
-
-def test_installed_command_writes_float64_csv(tmp_path):
-    out = tmp_path / "run.csv"
-    proc = subprocess.run([sys.executable, "-m", "jaxmb", "analyze", "slider-crank",
-                           "--t-end", "0.5", "--steps", "10", "--csv", str(out)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    check_slider_crank_csv(out, 0.5, 10)
 
 
 USER_MODEL = '''
@@ -191,3 +195,10 @@ def test_help_lists_the_ready_models(capsys):
     text = capsys.readouterr().out
     for name in ("slider-crank", "four-bar", "closed-chain", "spatial-slider-crank"):
         assert name in text
+
+
+def test_installed_command_writes_float64_csv(installed_command):
+    proc, out = installed_command
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    check_slider_crank_csv(out, 0.5, 10)  # 1e-9 holds only if the command enabled float64
