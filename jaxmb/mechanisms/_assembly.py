@@ -362,7 +362,9 @@ class Mechanism:
 
         from jaxmb.mechanisms import Mechanism, param, planar
         mech = Mechanism("planar")
-        crank, rod, slider = (mech.add_body(n) for n in ("crank", "rod", "slider"))
+        crank = mech.add_body("crank", x=0.1)        # guesses near the intended assembly
+        rod = mech.add_body("rod", x=0.45)
+        slider = mech.add_body("slider", x=0.7)
         L1, L2 = param("crank"), param("rod")
         mech.add(planar.revolute(crank, mech.ground, (-L1 / 2, 0), (0, 0)),
                  planar.revolute(crank, rod, (L1 / 2, 0), (-L2 / 2, 0)),
@@ -370,6 +372,8 @@ class Mechanism:
                  planar.translational(mech.ground, slider, (0, 0), (0, 0), axis_i=(1, 0)),
                  planar.angle_driver(crank, lambda t, p: p["omega"] * t))
         cons = mech.constraints          # a jaxmb.Constraints of fn(q, t, params)
+        res = jaxmb.kinematic_analysis(cons, mech.initial_guess(), times,
+                                       {"crank": 0.2, "rod": 0.5, "omega": 2.0})
     """
 
     def __init__(self, kind: str = "planar", name: str = "mechanism",
