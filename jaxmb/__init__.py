@@ -13,6 +13,7 @@ from .constraints import degrees_of_freedom as degrees_of_freedom
 from .kinematics import KinematicAnalysis as KinematicAnalysis
 from .kinematics import accelerations as accelerations
 from .kinematics import kinematic_analysis as kinematic_analysis
+from .kinematics import kinematic_analysis_batch as kinematic_analysis_batch
 from .kinematics import velocities as velocities
 from .newton import Solution as Solution
 from .newton import Status as Status
@@ -32,6 +33,7 @@ __all__ = [
     "default_tolerances",
     "degrees_of_freedom",
     "kinematic_analysis",
+    "kinematic_analysis_batch",
     "mechanisms",
     "models",
     "rotations",

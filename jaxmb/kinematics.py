@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .constraints import Constraints, as_constraints
-from .newton import Status, _resolve_tolerances, _solve_core
+from .newton import _BATCH_AXIS, Status, _resolve_devices, _resolve_tolerances, _solve_core
 
-__all__ = ["KinematicAnalysis", "accelerations", "kinematic_analysis", "velocities"]
+__all__ = ["KinematicAnalysis", "accelerations", "kinematic_analysis",
+           "kinematic_analysis_batch", "velocities"]
 
 _PREDICTORS = ("quadratic", "linear", "none")
 
@@ -451,11 +452,18 @@ def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=No
     """
     cons = as_constraints(fn_or_cons)
     q0 = _prepare_q(q0, "q0")
+    times, singular_tol = _check_options(q0.dtype, times, atol, rtol, max_iter, predictor,
+                                         singular_tol)
+    return _analysis_jit(cons, q0, times, params, atol, rtol, int(max_iter), bool(damped),
+                         predictor, singular_tol)
+
+
+def _check_options(dtype, times, atol, rtol, max_iter, predictor, singular_tol):
     times = jnp.asarray(times)
     if times.ndim != 1 or times.shape[0] < 1:
         raise ValueError(f"times must be a 1-D array of at least one time, got shape "
                          f"{times.shape}")
-    times = times.astype(q0.dtype)
+    times = times.astype(dtype)
     if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 0:
         raise ValueError(f"max_iter must be a non-negative int, got {max_iter!r}")
     if predictor not in _PREDICTORS:
@@ -464,6 +472,111 @@ def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=No
         if v is not None and isinstance(v, (int, float, np.floating, np.integer)) and not v >= 0:
             raise ValueError(f"{name} must be a number >= 0 or None, got {v!r}")
     if singular_tol is None:
-        singular_tol = default_singular_tol(q0.dtype)
-    return _analysis_jit(cons, q0, times, params, atol, rtol, int(max_iter), bool(damped),
+        singular_tol = default_singular_tol(dtype)
+    return times, singular_tol
+
+
+def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
+                  predictor, singular_tol):
+    atol, rtol = _resolve_tolerances(q0s.dtype, atol, rtol)
+    singular_tol = jnp.asarray(singular_tol, q0s.dtype)
+
+    def one(q0, p):
+        return _sweep(cons, q0, times, p, atol, rtol, max_iter, damped, predictor,
+                      singular_tol)
+
+    return jax.vmap(one, in_axes=(0, params_axis))(q0s, params)
+
+
+_BATCH_STATIC = ("cons", "params_axis", "max_iter", "damped", "predictor")
+
+
+@functools.partial(jax.jit, static_argnames=_BATCH_STATIC)
+def _analysis_batch_jit(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
+                        predictor, singular_tol):
+    return _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
                          predictor, singular_tol)
+
+
+@functools.partial(jax.jit, static_argnames=_BATCH_STATIC + ("mesh",))
+def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rtol, max_iter,
+                          damped, predictor, singular_tol):
+    from jax.sharding import PartitionSpec as P
+
+    lead = P(_BATCH_AXIS)
+    p_spec = lead if params_axis == 0 else P()
+
+    def local(q0s_, params_):
+        return _batch_sweeps(cons, q0s_, times, params_, params_axis, atol, rtol, max_iter,
+                             damped, predictor, singular_tol)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(lead, p_spec), out_specs=lead,
+                         check_vma=False)(q0s, params)
+
+
+def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_params=False,
+                             devices=None, atol=None, rtol=None, max_iter: int = 50,
+                             damped: bool = False, predictor: str = "quadratic",
+                             singular_tol=None) -> KinematicAnalysis:
+    """:func:`kinematic_analysis` of many trajectories at once, optionally over several devices.
+
+    Args:
+      q0s: initial guesses, shape ``(B, n)``: one trajectory per row (for instance the two
+        assembly modes of a four-bar, or many perturbed starts).
+      times: the time grid, shared by all trajectories.
+      params: the parameters, shared by all trajectories; or, with ``batch_params=True``, a
+        pytree whose every leaf has a leading axis of length B (one parameter set per row).
+      devices: ``None`` (one device, or the devices a sharded ``q0s`` lies on), ``"all"`` or a
+        list of devices: the trajectories are spread over them with ``jax.shard_map``, each
+        device sweeping its share; a B that does not divide evenly is padded and the padding
+        removed. Results equal the single-device run.
+      The other options are those of :func:`kinematic_analysis`.
+
+    Returns:
+      :class:`KinematicAnalysis` whose fields have the batch as their leading axis
+      (``q`` of shape ``(B, N, n)``, ``lock_index`` of shape ``(B,)``, ...).
+    """
+    cons = as_constraints(fn_or_cons)
+    mesh, out_sharding = _resolve_devices(devices, q0s)
+    q0s = jnp.asarray(q0s)
+    if not jnp.issubdtype(q0s.dtype, jnp.floating):
+        q0s = q0s.astype(jnp.result_type(float))
+    if q0s.ndim != 2:
+        raise ValueError(f"q0s must have shape (B, n), got {q0s.shape}")
+    B = q0s.shape[0]
+    times, singular_tol = _check_options(q0s.dtype, times, atol, rtol, max_iter, predictor,
+                                         singular_tol)
+    params_axis = None
+    if batch_params:
+        params_axis = 0
+        bad = [jnp.shape(x) for x in jax.tree_util.tree_leaves(params)
+               if jnp.ndim(x) < 1 or jnp.shape(x)[0] != B]
+        if bad or params is None:
+            raise ValueError(f"batch_params=True needs every leaf of params to have a leading "
+                             f"axis of length B = {B}; got leaves of shapes {bad or 'none'}")
+    opts = (atol, rtol, int(max_iter), bool(damped), predictor, singular_tol)
+    if mesh is None:
+        return _analysis_batch_jit(cons, q0s, times, params, params_axis, *opts)
+
+    D = mesh.devices.size
+    pad = (-B) % D
+
+    def padded(x):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+    if B == 0:
+        return _analysis_batch_jit(cons, q0s, times, params, params_axis, *opts)
+    q0p = padded(q0s)
+    pp = jax.tree_util.tree_map(padded, params) if params_axis == 0 else params
+    res = _analysis_sharded_jit(cons, mesh, q0p, times, pp, params_axis, *opts)
+    res = jax.tree_util.tree_map(lambda a: a[:B], res) if pad else res
+    if out_sharding is not None:
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        lane = out_sharding[1]
+        spec = lane.spec if isinstance(lane, NamedSharding) else PartitionSpec(_BATCH_AXIS)
+        res = jax.tree_util.tree_map(
+            lambda a: jax.device_put(a, NamedSharding(lane.mesh, PartitionSpec(
+                *spec, *([None] * (a.ndim - 1))))), res)
+    return res

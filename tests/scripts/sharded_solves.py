@@ -124,4 +124,32 @@ try:
 except ValueError as err:
     check("bad devices raise", "devices must be" in str(err), str(err))
 
+# kinematic analysis of a batch of trajectories, sharded
+fb = jaxmb.models.four_bar()
+times = np.linspace(0.0, 3.0, 31)
+starts = np.stack([fb.q0, jaxmb.models.four_bar(mode="crossed").q0] * 3)[:5]  # B = 5, uneven
+starts = starts + 1e-3 * rng.normal(size=starts.shape)
+ref = jaxmb.kinematic_analysis_batch(fb.constraints, starts, times, fb.params)
+for devices in ("all", jax.devices()[:3]):
+    got = jaxmb.kinematic_analysis_batch(fb.constraints, starts, times, fb.params,
+                                         devices=devices)
+    label = devices if isinstance(devices, str) else f"{len(devices)} devices"
+    check(f"kinematic batch {label}: equal to one device", same(ref, got))
+    check(f"kinematic batch {label}: unpadded", got.q.shape == (5, 31, 9))
+single = jaxmb.kinematic_analysis(fb.constraints, starts[3], times, fb.params)
+check("kinematic batch: row equals a single analysis",
+      np.allclose(np.asarray(ref.q[3]), np.asarray(single.q), rtol=0, atol=1e-13))
+# a parameter batch that locks in one row: a short rod stops the slider-crank
+sc = jaxmb.models.slider_crank()
+pset = {k: jnp.asarray([v, v, v, v]) for k, v in sc.params.items()}
+pset["rod"] = jnp.asarray([0.5, 0.15, 0.4, 0.3])
+t_sc = np.linspace(0.0, 1.5, 16)
+ref = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_sc, pset,
+                                     batch_params=True)
+got = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_sc, pset,
+                                     batch_params=True, devices="all")
+check("kinematic parameter batch: equal to one device", same(ref, got))
+check("kinematic parameter batch: the short rod locks, the others do not",
+      bool(np.asarray(ref.locked[1]).any()) and not bool(np.asarray(ref.locked[0]).any()))
+
 sys.exit(1 if failures else 0)
