@@ -92,14 +92,22 @@ def add_parser(sub):
     return p
 
 
-def _steps(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1 step, got {value}")
-    return value
+def int_at_least(lowest: int):
+    """An argparse type: a whole number >= ``lowest``, with a readable error otherwise."""
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"expected a number >= {lowest}, got {value}")
+        return value
+
+    return parse
+
+
+_steps = int_at_least(1)
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from ._cli_analyze import add_parser as add_analyze_parser
+from ._cli_analyze import int_at_least
 
 _DESCRIPTION = """\
 jaxmb: exact, batched, differentiable multibody kinematics from one constraint function.
@@ -187,14 +188,7 @@ def _demo(args):
     return 0
 
 
-def _positive_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
-    return value
+_positive_int = int_at_least(0)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -189,16 +189,16 @@ def _refresh(f, solver, q):
     return keep, scale, finite
 
 
-def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_finite) -> _State:
-    """Decide whether lane st stops at q_k; otherwise take one step. All arrays of one lane."""
-    q = st.q
-    rnorm = _inf_norm(r)
-    finite = jnp.all(jnp.isfinite(r)) & j_finite
-    tol = atol + rtol * scale * jnp.maximum(1.0, _inf_norm(q))
-    converged = finite & (rnorm <= tol)
-    out_of_iters = st.k >= cfg.max_iter
+def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, converged, tol, keep,
+                 j_finite) -> _State:
+    """Stop lane st at q_k, or take one step from it. All arrays of one lane.
 
-    r_safe = jnp.where(finite, r, 0.0)
+    ``converged`` was decided from C at q_k alone; ``keep`` holds C_q (or its factors) from the
+    last refresh, which a converged lane does not need.
+    """
+    q = st.q
+    out_of_iters = st.k >= cfg.max_iter
+    r_safe = jnp.where(r_finite, r, 0.0)
     if cfg.solver == "lstsq":
         J, usv = keep
         dq, singular = _linalg.lstsq_step(J, usv, r_safe, tol)
@@ -206,13 +206,16 @@ def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_fini
         dq, singular = _linalg.solve(keep, r_safe, cfg.solver)
     q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
     step_ok = jnp.all(jnp.isfinite(q_new))
+    finite = r_finite & (converged | j_finite)
 
     status = jnp.where(
-        ~finite, Status.NONFINITE,
+        ~r_finite, Status.NONFINITE,
         jnp.where(converged, Status.CONVERGED,
                   jnp.where(out_of_iters, Status.MAX_ITERATIONS,
-                            jnp.where(singular, Status.SINGULAR_JACOBIAN,
-                                      jnp.where(step_ok, _RUNNING, Status.NONFINITE)))))
+                            jnp.where(~j_finite, Status.NONFINITE,
+                                      jnp.where(singular, Status.SINGULAR_JACOBIAN,
+                                                jnp.where(step_ok, _RUNNING,
+                                                          Status.NONFINITE))))))
     status = status.astype(jnp.int32)
     update = status == _RUNNING
     # When C or C_q is not finite at q_k, q_k is no use to anyone: hand back q_{k-1}, the last
@@ -222,7 +225,7 @@ def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_fini
         q_prev=q,
         k=st.k + update.astype(jnp.int32),
         status=status,
-        residual_norm=jnp.where(finite, rnorm, st.residual_norm),
+        residual_norm=jnp.where(r_finite, rnorm, st.residual_norm),
         step_norm=jnp.where(update, _inf_norm(dq), st.step_norm),
     )
 
@@ -230,10 +233,12 @@ def _lane_update(f, cfg: _Config, atol, rtol, st: _State, r, keep, scale, j_fini
 def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, rtol, k_stop):
     """Advance every lane of ``state`` until it stops or has taken ``k_stop`` updates.
 
-    The loop runs while any lane is active; finished lanes are carried unchanged. C_q is
-    evaluated (and factored) on the first pass and then every ``cfg.jacobian_every`` passes;
-    in between, steps reuse the kept factors (chord steps), which cost one evaluation of C
-    and one pair of triangular solves instead of a Jacobian and a factorisation.
+    The loop runs while any lane is active; finished lanes are carried unchanged. Each pass
+    evaluates C at every lane's q_k and decides convergence from it (the scale of the
+    tolerance comes from the last C_q); C_q is evaluated and factored only when some lane
+    still has to step, and with ``cfg.jacobian_every = k`` only every k-th step (chord steps
+    reuse the kept factors in between). So the pass in which the last lanes converge costs one
+    evaluation of C, not a Jacobian and a factorisation.
     """
 
     def f(q):
@@ -248,11 +253,7 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
             keep = (keep, _linalg.svd_lanes(keep))
         return keep, scale, finite
 
-    keep0, scale0, _ = jax.eval_shape(refresh_all, state.q)
-    keep = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), keep0)
-    scale = jnp.zeros(scale0.shape, scale0.dtype)
-    j_finite = jnp.ones((B,), bool)
-    update_all = jax.vmap(functools.partial(_lane_update, f, cfg, atol, rtol))
+    update_all = jax.vmap(functools.partial(_lane_update, f, cfg))
 
     def active_of(st):
         return (st.status == _RUNNING) & (st.k < k_stop)
@@ -262,20 +263,24 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
         return jnp.any(active_of(st))
 
     def body(carry):
-        st, keep, scale, j_finite, it = carry
+        st, keep, scale, j_finite, age = carry
         active = active_of(st)
         r = jax.vmap(f)(st.q)
-        if cfg.jacobian_every == 1:
-            keep, scale, j_finite = refresh_all(st.q)
-        else:
-            keep, scale, j_finite = jax.lax.cond(
-                it % cfg.jacobian_every == 0, refresh_all,
-                lambda q: (keep, scale, jnp.ones_like(j_finite)), st.q)
-        new = update_all(st, r, keep, scale, j_finite)
+        rnorm = jnp.max(jnp.abs(r), axis=1) if r.shape[1] else jnp.zeros((B,), r.dtype)
+        r_finite = jnp.all(jnp.isfinite(r), axis=1)
+        tol = atol + rtol * scale * jnp.maximum(1.0, jnp.max(jnp.abs(st.q), axis=1))
+        converged = r_finite & (rnorm <= tol)
+        need = active & r_finite & ~converged & (st.k < cfg.max_iter)
+        refresh = jnp.any(need) & (age >= cfg.jacobian_every)
+        keep, scale, j_finite = jax.lax.cond(
+            refresh, refresh_all, lambda q: (keep, scale, jnp.ones_like(j_finite)), st.q)
+        new = update_all(st, r, rnorm, r_finite, converged, tol, keep, j_finite)
         st = jax.tree_util.tree_map(
             lambda a, b: jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b), new, st)
-        return st, keep, scale, j_finite, it + 1
+        age = jnp.where(refresh, 0, age) + jnp.any(need).astype(jnp.int32)
+        return st, keep, scale, j_finite, age
 
+    keep, scale, j_finite = refresh_all(state.q)
     carry = (state, keep, scale, j_finite, jnp.zeros((), jnp.int32))
     return jax.lax.while_loop(cond, body, carry)[0]
 
