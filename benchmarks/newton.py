@@ -7,7 +7,10 @@ Peers, all held to the same stopping rule (max|C| <= 1e-10) and at most 50 itera
             so finished guesses cost nothing.
   optx      optimistix.root_find(optimistix.Newton) under jax.vmap and jax.jit.
   naive     jax.vmap of a lax.while_loop with jax.jacfwd and jnp.linalg.solve.
-  jaxmb     jaxmb.solve_batch.
+  jaxmb     jaxmb.solve_batch on one device (XLA:CPU then runs it on one core).
+  jaxmb_all jaxmb.solve_batch(devices="all") in a child process started with
+            XLA_FLAGS=--xla_force_host_platform_device_count=<2 x cores>, so every core works;
+            its compile time includes the child's start.
 
 Every guess's result is checked independently with the NumPy residual; "conv" is the fraction
 of guesses at which max|C| <= 1e-9 and the solver itself reported success. Compile time (the
@@ -47,6 +50,7 @@ MAX_ITER = 50
 DEFAULT_BATCH = {"seed_task4": 100_000, "slider_crank": 100_000, "chain10": 10_000,
                  "chain30": 10_000}
 QUICK_BATCH = {"seed_task4": 20_000, "slider_crank": 20_000, "chain10": 2_000, "chain30": 500}
+ALL_PEERS = ["scipy", "numpy", "optx", "naive", "jaxmb", "jaxmb_all"]
 SCIPY_SAMPLE = {"seed_task4": 2000, "slider_crank": 1000, "chain10": 300, "chain30": 100}
 
 
@@ -147,6 +151,33 @@ def make_naive(model, t):
     return run
 
 
+def jaxmb_all_cores(key, B, seed, repeats):
+    """Run the jaxmb peer in a child process that sees one XLA device per half core."""
+    import subprocess
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={2 * (os.cpu_count() or 1)}")
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", key, "--batch", str(B),
+           "--seed", str(seed), "--repeats", str(repeats)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
+
+
+def _child(key, B, seed, repeats):
+    prob = problems()[key]
+    q0s = prob.guesses(B, np.random.default_rng(seed))
+
+    def run(q0s_, params):
+        sols = jaxmb.solve_batch(prob.model.constraints, q0s_, prob.t, params, atol=TOL,
+                                 rtol=0.0, max_iter=MAX_ITER, devices="all")
+        return sols.q, sols.converged
+
+    q, ok, wall, comp = time_jax(run, q0s, prob.model.params, repeats)
+    print(json.dumps(dict(solves_per_s=B / wall, wall_s=wall, compile_s=comp,
+                          converged=verified(prob, q, ok),
+                          note=f"{len(jax.devices())} CPU devices")))
+
+
 def make_jaxmb(model, t):
     def run(q0s, params):
         sols = jaxmb.solve_batch(model.constraints, q0s, t, params, atol=TOL, rtol=0.0,
@@ -191,8 +222,8 @@ def verified(prob, q, ok):
     return float(np.mean(good & ok))
 
 
-def bench_problem(key, prob, B, repeats, peers, rng, straggler):
-    q0s = prob.guesses(B, rng)
+def bench_problem(key, prob, B, repeats, peers, seed, straggler):
+    q0s = prob.guesses(B, np.random.default_rng(seed))
     params = prob.model.params
     rows = {}
     for peer in peers:
@@ -202,6 +233,9 @@ def bench_problem(key, prob, B, repeats, peers, rng, straggler):
             rate = S / wall
             rows[peer] = dict(solves_per_s=rate, wall_s=B / rate, compile_s=0.0,
                               converged=verified(prob, q, ok), note=f"{S} guesses, extrapolated")
+            continue
+        if peer == "jaxmb_all":
+            rows[peer] = jaxmb_all_cores(key, B, seed, repeats)
             continue
         if peer == "numpy":
             q, ok, wall, comp = time_host(numpy_newton, prob.residual_jacobian, q0s, prob.t,
@@ -245,10 +279,11 @@ def _pathological(key, prob):
 
 
 def markdown(results, device):
-    peers = ["scipy", "numpy", "optx", "naive", "jaxmb"]
+    peers = [p for p in ALL_PEERS if any(p in r["peers"] for r in results)]
+    best = "jaxmb_all" if "jaxmb_all" in peers else "jaxmb"
     lines = [f"Device: {device}. Solves per second (converged fraction); compile time apart.",
-             "", "| problem | n | B | " + " | ".join(peers) + " | jaxmb / numpy | jaxmb / optx"
-             " | jaxmb / scipy |", "|" + " --- |" * (len(peers) + 6)]
+             "", "| problem | n | B | " + " | ".join(peers) + f" | {best} / numpy | {best} / "
+             f"optx | {best} / scipy |", "|" + " --- |" * (len(peers) + 6)]
     for r in results:
         cells = []
         for p in peers:
@@ -261,8 +296,8 @@ def markdown(results, device):
             return f"{peers[a]['solves_per_s'] / peers[b]['solves_per_s']:.1f}x"
 
         lines.append(f"| {r['problem']} | {r['n']} | {r['batch']:,} | " + " | ".join(cells)
-                     + f" | {ratio('jaxmb', 'numpy')} | {ratio('jaxmb', 'optx')} | "
-                       f"{ratio('jaxmb', 'scipy')} |")
+                     + f" | {ratio(best, 'numpy')} | {ratio(best, 'optx')} | "
+                       f"{ratio(best, 'scipy')} |")
     strag = [r for r in results if "straggler" in r]
     if strag:
         lines += ["", "One pathological guess (runs to max_iter) in the batch: time with it / "
@@ -288,15 +323,17 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--problems", nargs="+", default=list(DEFAULT_BATCH),
                     choices=list(DEFAULT_BATCH))
-    ap.add_argument("--peers", nargs="+", default=["scipy", "numpy", "optx", "naive", "jaxmb"],
-                    choices=["scipy", "numpy", "optx", "naive", "jaxmb"])
+    ap.add_argument("--peers", nargs="+", default=ALL_PEERS, choices=ALL_PEERS)
     ap.add_argument("--batch", type=int, help="one batch size for every problem")
     ap.add_argument("--quick", action="store_true", help="small batches")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-straggler", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child:
+        return _child(args.child, args.batch, args.seed, args.repeats)
 
     device = f"{jax.devices()[0].device_kind} ({jax.devices()[0].platform}), " \
              f"{os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}"
@@ -305,9 +342,8 @@ def main(argv=None):
     results = []
     for key in args.problems:
         B = args.batch or (QUICK_BATCH if args.quick else DEFAULT_BATCH)[key]
-        rng = np.random.default_rng(args.seed)
         strag = not args.no_straggler and key in ("seed_task4", "chain30")
-        r = bench_problem(key, probs[key], B, args.repeats, args.peers, rng, strag)
+        r = bench_problem(key, probs[key], B, args.repeats, args.peers, args.seed, strag)
         results.append(r)
         for p, row in r["peers"].items():
             print(f"  {r['problem']:>24} {p:>6}: {_si(row['solves_per_s']):>8} solves/s, "

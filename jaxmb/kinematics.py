@@ -477,7 +477,7 @@ def _check_options(dtype, times, atol, rtol, max_iter, predictor, singular_tol):
 
 
 def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
-                  predictor, singular_tol):
+                  predictor, singular_tol, sequential=False):
     atol, rtol = _resolve_tolerances(q0s.dtype, atol, rtol)
     singular_tol = jnp.asarray(singular_tol, q0s.dtype)
 
@@ -485,6 +485,12 @@ def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, d
         return _sweep(cons, q0, times, p, atol, rtol, max_iter, damped, predictor,
                       singular_tol)
 
+    if sequential:
+        # One trajectory after another, so every LAPACK call sees one matrix: on CPU host
+        # devices a batched call can deadlock the thread pool they share (jax 0.10.2).
+        if params_axis is None:
+            return jax.lax.map(lambda q0: one(q0, params), q0s)
+        return jax.lax.map(lambda a: one(*a), (q0s, params))
     return jax.vmap(one, in_axes=(0, params_axis))(q0s, params)
 
 
@@ -506,9 +512,11 @@ def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rto
     lead = P(_BATCH_AXIS)
     p_spec = lead if params_axis == 0 else P()
 
+    sequential = mesh.devices.flat[0].platform == "cpu"
+
     def local(q0s_, params_):
         return _batch_sweeps(cons, q0s_, times, params_, params_axis, atol, rtol, max_iter,
-                             damped, predictor, singular_tol)
+                             damped, predictor, singular_tol, sequential)
 
     return jax.shard_map(local, mesh=mesh, in_specs=(lead, p_spec), out_specs=lead,
                          check_vma=False)(q0s, params)
@@ -529,7 +537,9 @@ def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_param
       devices: ``None`` (one device, or the devices a sharded ``q0s`` lies on), ``"all"`` or a
         list of devices: the trajectories are spread over them with ``jax.shard_map``, each
         device sweeping its share; a B that does not divide evenly is padded and the padding
-        removed. Results equal the single-device run.
+        removed. Results equal the single-device run's (statuses and lock times exactly; on
+        CPU devices each device sweeps its trajectories one after another, so LAPACK sees one
+        matrix per call, and the floats agree to a few ulps).
       The other options are those of :func:`kinematic_analysis`.
 
     Returns:

@@ -124,6 +124,7 @@ class _Config(NamedTuple):
     damped: bool
     solver: str  # "gauss" | "lu" | "lstsq", see jaxmb._linalg
     jacobian_every: int  # 1: Newton; k > 1: reuse C_q and its factors for k steps
+    per_matrix: bool = False  # one LAPACK call per lane (see _linalg.svd_lanes): sharded CPU runs
 
 
 class _State(NamedTuple):
@@ -179,31 +180,24 @@ def _backtrack(f, q, r, dq):
     return q + alpha * dq
 
 
-def _refresh(f, solver, q):
-    """C_q at q, its norm, whether it is finite, and what later steps need of it."""
+def _jacobian(f, q):
+    """C_q at q (zeroed if not finite), its infinity norm, and whether it was finite."""
     J = jax.jacfwd(f)(q)
     finite = jnp.all(jnp.isfinite(J))
     scale = jnp.max(jnp.sum(jnp.abs(J), axis=1))
-    J = jnp.where(finite, J, 0.0)
-    keep = J if solver == "lstsq" else _linalg.factor(J, solver)
-    return keep, scale, finite
+    return jnp.where(finite, J, 0.0), scale, finite
 
 
-def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, converged, tol, keep,
+def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, converged, dq, singular,
                  j_finite) -> _State:
     """Stop lane st at q_k, or take one step from it. All arrays of one lane.
 
-    ``converged`` was decided from C at q_k alone; ``keep`` holds C_q (or its factors) from the
-    last refresh, which a converged lane does not need.
+    ``converged`` was decided from C at q_k alone; ``dq`` and ``singular`` come from the
+    linear solve with the C_q of the last refresh, which a converged lane does not need.
     """
     q = st.q
     out_of_iters = st.k >= cfg.max_iter
     r_safe = jnp.where(r_finite, r, 0.0)
-    if cfg.solver == "lstsq":
-        J, usv = keep
-        dq, singular = _linalg.lstsq_step(J, usv, r_safe, tol)
-    else:
-        dq, singular = _linalg.solve(keep, r_safe, cfg.solver)
     q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
     step_ok = jnp.all(jnp.isfinite(q_new))
     finite = r_finite & (converged | j_finite)
@@ -245,13 +239,27 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
         return cons._call(q, t, params)
 
     B = state.q.shape[0]
-    _refresh_lanes = jax.vmap(lambda q: _refresh(f, cfg.solver, q))
+    # Under shard_map on the CPU, a batched LAPACK call spreads its matrices over the thread
+    # pool shared by all host devices, and the devices' calls can starve each other into a
+    # deadlock (jax 0.10.2); one matrix per call (lax.map) never enters the pool.
+    per_matrix = cfg.per_matrix and cfg.solver == "lu"  # "gauss" makes no LAPACK call
+    lanes = (lambda fn: (lambda *a: jax.lax.map(lambda x: fn(*x), a))) if per_matrix \
+        else jax.vmap
+    _jacobians = jax.vmap(lambda q: _jacobian(f, q))
 
     def refresh_all(q):
-        keep, scale, finite = _refresh_lanes(q)
+        J, scale, finite = _jacobians(q)
         if cfg.solver == "lstsq":
-            keep = (keep, _linalg.svd_lanes(keep))
+            keep = (J, _linalg.svd_lanes(J))
+        else:
+            keep = lanes(lambda J_: _linalg.factor(J_, cfg.solver))(J)
         return keep, scale, finite
+
+    def solve_all(keep, r, tol):
+        if cfg.solver == "lstsq":
+            J, usv = keep
+            return jax.vmap(_linalg.lstsq_step)(J, usv, r, tol)
+        return lanes(lambda k, r_: _linalg.solve(k, r_, cfg.solver))(keep, r)
 
     update_all = jax.vmap(functools.partial(_lane_update, f, cfg))
 
@@ -274,7 +282,8 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
         refresh = jnp.any(need) & (age >= cfg.jacobian_every)
         keep, scale, j_finite = jax.lax.cond(
             refresh, refresh_all, lambda q: (keep, scale, jnp.ones_like(j_finite)), st.q)
-        new = update_all(st, r, rnorm, r_finite, converged, tol, keep, j_finite)
+        dq, singular = solve_all(keep, jnp.where(r_finite[:, None], r, 0.0), tol)
+        new = update_all(st, r, rnorm, r_finite, converged, dq, singular, j_finite)
         st = jax.tree_util.tree_map(
             lambda a, b: jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b), new, st)
         age = jnp.where(refresh, 0, age) + jnp.any(need).astype(jnp.int32)
@@ -588,9 +597,11 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
         (``jax.devices()``), or a list of devices. The guesses are spread over the devices,
         ``chunk_size`` lanes per device per call, each device iterating on its own lanes; a
         batch that does not divide evenly is padded and the padding removed. Statuses and
-        iteration counts equal the single-device run's; the floats are bit for bit the same
-        unless XLA compiles a dot product inside ``fn`` differently for the sharded program
-        (then they agree to a few ulps). A ``q0s`` that is a sharded ``jax.Array`` gives
+        iteration counts equal the single-device run's. The floats are bit for bit the same
+        for small square systems (n <= 4); on CPU devices, systems that need LAPACK (LU for
+        n > 4, SVD when m != n) run one matrix per call in the sharded program (jaxlib's
+        batched CPU kernels can deadlock across host devices) and agree to a few ulps. A
+        ``q0s`` that is a sharded ``jax.Array`` gives
         results with the same sharding.
     """
 
@@ -653,6 +664,8 @@ def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, k_stop):
     from jax.sharding import PartitionSpec
 
     specs = _State(*(PartitionSpec(_BATCH_AXIS, *([None] * (a.ndim - 1))) for a in state))
+
+    cfg = cfg._replace(per_matrix=mesh.devices.flat[0].platform == "cpu")
 
     def local(st):
         return _run_lanes(cons, cfg, st, t, params, atol, rtol, k_stop)

@@ -38,8 +38,9 @@ def same(a, b):
 def same_to_rounding(a, b):
     """Statuses and iteration counts exactly, floats to a few ulps.
 
-    For the redundant four-bar, XLA:CPU compiles the model's own dot product differently in the
-    sharded program, so the last bits of q may differ; everything else is bit for bit.
+    Systems solved by LAPACK (LU for square n > 4, SVD for m != n) run one matrix per call in
+    the sharded CPU program (a batched call can deadlock there) and XLA may compile a model's
+    dot products differently, so the last bits of q may differ; statuses and counts may not.
     """
     exact = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
                 ((a.status, b.status), (a.iterations, b.iterations)))
@@ -94,7 +95,7 @@ for name, (model, guesses, opts) in cases.items():
             model.constraints, q0s, 0.1, model.params, chunk_size=64, devices=devices, **opts
         )
         label = devices if isinstance(devices, str) else f"{len(devices)} devices"
-        if name == "four_bar_redundant":
+        if name in ("four_bar_redundant", "slider_crank_chord"):
             check(f"{name} {label}: equal to one device (to rounding)",
                   same_to_rounding(ref, got))
         else:
@@ -124,6 +125,15 @@ try:
 except ValueError as err:
     check("bad devices raise", "devices must be" in str(err), str(err))
 
+def same_kin(a, b):
+    """Statuses, lock indices exactly; floats (NaN where locked) to a few ulps."""
+    ints = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+               ((a.status, b.status), (a.lock_index, b.lock_index), (a.locked, b.locked)))
+    return ints and all(np.allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12,
+                                    equal_nan=True) for x, y in
+                        ((a.q, b.q), (a.q_dot, b.q_dot), (a.q_ddot, b.q_ddot)))
+
+
 # kinematic analysis of a batch of trajectories, sharded
 fb = jaxmb.models.four_bar()
 times = np.linspace(0.0, 3.0, 31)
@@ -134,7 +144,7 @@ for devices in ("all", jax.devices()[:3]):
     got = jaxmb.kinematic_analysis_batch(fb.constraints, starts, times, fb.params,
                                          devices=devices)
     label = devices if isinstance(devices, str) else f"{len(devices)} devices"
-    check(f"kinematic batch {label}: equal to one device", same(ref, got))
+    check(f"kinematic batch {label}: equal to one device", same_kin(ref, got))
     check(f"kinematic batch {label}: unpadded", got.q.shape == (5, 31, 9))
 single = jaxmb.kinematic_analysis(fb.constraints, starts[3], times, fb.params)
 check("kinematic batch: row equals a single analysis",
@@ -148,7 +158,7 @@ ref = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_s
                                      batch_params=True)
 got = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_sc, pset,
                                      batch_params=True, devices="all")
-check("kinematic parameter batch: equal to one device", same(ref, got))
+check("kinematic parameter batch: equal to one device", same_kin(ref, got))
 check("kinematic parameter batch: the short rod locks, the others do not",
       bool(np.asarray(ref.locked[1]).any()) and not bool(np.asarray(ref.locked[0]).any()))
 
