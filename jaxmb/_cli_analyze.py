@@ -329,9 +329,9 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
+    # float64 is switched on by jaxmb.cli.main for the whole command
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     import jaxmb
 
     model, label = load_model(args.model)

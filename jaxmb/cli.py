@@ -10,6 +10,7 @@ does).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -170,8 +171,6 @@ def _batched(jaxmb, batch, seed):
 
 def _demo(args):
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     import jaxmb
@@ -221,7 +220,16 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    return args.func(args)
+    import jax
+
+    # The command computes in float64: for its own process only (importing jaxmb never
+    # touches this flag).
+    jax.config.update("jax_enable_x64", True)
+    try:
+        return args.func(args)
+    except BrokenPipeError:  # output piped into `head` and the like: stop quietly
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - Python flushes it at exit
+        return 0
 
 
 if __name__ == "__main__":
