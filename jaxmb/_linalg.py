@@ -36,7 +36,8 @@ def _safe_reciprocal(x):
     return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
 
 
-def _equilibrate(J):
+def equilibrate(J):
+    """(J scaled to unit max-norm rows, then columns; the row scales; the column scales)."""
     row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
     Jr = J * row[:, None]
     col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
@@ -86,7 +87,7 @@ def _gauss_solve(A, b):
 def factor(J, solver: str) -> Factors:
     """Prepare J for ``solve``: equilibrate, and factor unless the solver does it per solve."""
     n = J.shape[0]
-    Js, row, col = _equilibrate(J)
+    Js, row, col = equilibrate(J)
     if solver == "gauss":
         return Factors(Js, jnp.zeros((n,), jnp.int32), row, col, jnp.zeros((), bool))
     eps = jnp.finfo(J.dtype).eps

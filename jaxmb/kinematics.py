@@ -27,8 +27,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _linalg
 from .constraints import Constraints, as_constraints
-from .newton import _BATCH_AXIS, Status, _resolve_devices, _resolve_tolerances, _solve_core
+from .newton import (
+    _BATCH_AXIS,
+    Status,
+    _check_max_iter,
+    _check_nonnegative,
+    _resolve_devices,
+    _resolve_tolerances,
+    _solve_core,
+    _time_array,
+)
 
 __all__ = ["KinematicAnalysis", "accelerations", "kinematic_analysis",
            "kinematic_analysis_batch", "velocities"]
@@ -50,11 +60,6 @@ def _factor(J):
     return lambda b: P @ b
 
 
-def _safe_reciprocal(x):
-    nonzero = x > 0
-    return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
-
-
 def _rcond(J):
     """Reciprocal condition number of C_q after row and column equilibration.
 
@@ -64,11 +69,8 @@ def _rcond(J):
     column, and small near a lock (a toggle, dead-centre or change point). A diagnostic only:
     no gradient flows through it.
     """
-    J = jax.lax.stop_gradient(J)
-    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
-    Jr = J * row[:, None]
-    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
-    s = jnp.linalg.svd(Jr * col[None, :], compute_uv=False)
+    Js, _, _ = _linalg.equilibrate(jax.lax.stop_gradient(J))
+    s = jnp.linalg.svd(Js, compute_uv=False)
     return jnp.where(s[0] > 0, s[-1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
 
 
@@ -106,13 +108,6 @@ def _like(v, q, name):
     return v.astype(q.dtype)
 
 
-def _scalar_time(t, dtype):
-    t = jnp.asarray(t)
-    if t.ndim != 0:
-        raise ValueError(f"t must be a scalar, got shape {t.shape}")
-    return t.astype(dtype)
-
-
 @functools.partial(jax.jit, static_argnames=("cons",))
 def _velocities_jit(cons, q, t, params):
     J = cons.C_q(q, t, params)
@@ -145,7 +140,7 @@ def velocities(fn_or_cons, q, t=0.0, params=None):
     """
     cons = as_constraints(fn_or_cons)
     q = _prepare_q(q)
-    return _velocities_jit(cons, q, _scalar_time(t, q.dtype), params)
+    return _velocities_jit(cons, q, _time_array(t, q.dtype), params)
 
 
 def accelerations(fn_or_cons, q, q_dot, t=0.0, params=None):
@@ -158,7 +153,7 @@ def accelerations(fn_or_cons, q, q_dot, t=0.0, params=None):
     cons = as_constraints(fn_or_cons)
     q = _prepare_q(q)
     q_dot = _like(q_dot, q, "q_dot")
-    return _accelerations_jit(cons, q, q_dot, _scalar_time(t, q.dtype), params)
+    return _accelerations_jit(cons, q, q_dot, _time_array(t, q.dtype), params)
 
 
 # --------------------------------------------------------------------------------------------
@@ -464,13 +459,10 @@ def _check_options(dtype, times, atol, rtol, max_iter, predictor, singular_tol):
         raise ValueError(f"times must be a 1-D array of at least one time, got shape "
                          f"{times.shape}")
     times = times.astype(dtype)
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 0:
-        raise ValueError(f"max_iter must be a non-negative int, got {max_iter!r}")
+    _check_max_iter(max_iter)
     if predictor not in _PREDICTORS:
         raise ValueError(f"predictor must be one of {_PREDICTORS}, got {predictor!r}")
-    for name, v in (("atol", atol), ("rtol", rtol), ("singular_tol", singular_tol)):
-        if v is not None and isinstance(v, (int, float, np.floating, np.integer)) and not v >= 0:
-            raise ValueError(f"{name} must be a number >= 0 or None, got {v!r}")
+    _check_nonnegative(atol=atol, rtol=rtol, singular_tol=singular_tol)
     if singular_tol is None:
         singular_tol = default_singular_tol(dtype)
     return times, singular_tol

@@ -383,10 +383,15 @@ def _check_max_iter(max_iter):
     return int(max_iter)
 
 
-def _check_tolerances(atol, rtol):
-    for name, v in (("atol", atol), ("rtol", rtol)):
+def _check_nonnegative(**values):
+    """Each named value must be None or a number >= 0 (traced values pass unchecked)."""
+    for name, v in values.items():
         if v is not None and isinstance(v, (int, float, np.floating, np.integer)) and not v >= 0:
             raise ValueError(f"{name} must be a number >= 0 or None, got {v!r}")
+
+
+def _check_tolerances(atol, rtol):
+    _check_nonnegative(atol=atol, rtol=rtol)
     return atol, rtol
 
 
@@ -401,9 +406,10 @@ def _num_constraints(cons, q, t, params):
     return jax.eval_shape(lambda q_: cons._call(q_, t, params), q).shape[0]
 
 
-def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver="auto"):
+def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver="auto", m=None):
     max_iter = _check_max_iter(max_iter)
-    m, n = _num_constraints(cons, q, t, params), q.shape[-1]
+    n = q.shape[-1]
+    m = _num_constraints(cons, q, t, params) if m is None else m
     if linear_solver == "auto":
         solver = _linalg.choose_solver(m, n)
     elif linear_solver in ("gauss", "lu"):
@@ -522,10 +528,10 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     t = _time_array(t, dtype)
     atol, rtol = _check_tolerances(atol, rtol)
     atol, rtol = _resolve_tolerances(dtype, atol, rtol)
-    cfg = _config(cons, jnp.asarray(q0s[0]) if B else jnp.zeros(n, dtype), t, params,
-                  max_iter, damped, jacobian_every, linear_solver)
     params = jax.tree_util.tree_map(jnp.asarray, params)
     m = _num_constraints(cons, jnp.zeros(n, dtype), t, params)
+    cfg = _config(cons, jnp.zeros(n, dtype), t, params, max_iter, damped, jacobian_every,
+                  linear_solver, m=m)
     if chunk_size is None:
         chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY)
     elif not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:

@@ -150,18 +150,28 @@ def distance(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), length=1.0) -> Join
     One row; the squared form is smooth everywhere, but its gradient vanishes where the two
     points coincide, so it suits lengths well above zero.
     """
-    check_bodies("distance", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "distance: s_i"), vector(s_j, 2, "distance: s_j")
-    L = scalar(length, "distance: length")
+    def length_of():
+        L = scalar(length, "distance: length")
+        return lambda t, params, dtype: L(params, dtype)
+
+    return _distance_joint("distance", body_i, body_j, s_i, s_j, length_of, "length")
+
+
+def _distance_joint(kind, body_i, body_j, s_i, s_j, length_of, row):
+    """One row ``|P_j - P_i|^2 - length_at(t, params, dtype)^2``, shared by the distance
+    constraint (a fixed length) and the distance driver (a length in time); ``length_of()``
+    checks the length argument and returns ``length_at``."""
+    check_bodies(kind, "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, f"{kind}: s_i"), vector(s_j, 2, f"{kind}: s_j")
+    length_at = length_of()
 
     def fn(coords, t, params, dtype):
         qi, qj = coords
         d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        ell = L(params, dtype)
+        ell = length_at(t, params, dtype)
         return jnp.stack([d @ d - ell * ell])
 
-    return Joint(label("distance", body_i, body_j), (body_i, body_j), 1, fn, ("length",),
-                 "planar")
+    return Joint(label(kind, body_i, body_j), (body_i, body_j), 1, fn, (row,), "planar")
 
 
 def point_on_line(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0)) -> Joint:
@@ -223,18 +233,11 @@ def coordinate_driver(body, coordinate, f) -> Joint:
 
 def distance_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), f=1.0) -> Joint:
     """Distance driver (a linear actuator between two pins): ``|P_j - P_i|^2 - f(t)^2``."""
-    check_bodies("distance_driver", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "distance_driver: s_i"), vector(s_j, 2, "distance_driver: s_j")
-    g = driver_function(f, "distance_driver")
+    def length_of():
+        g = driver_function(f, "distance_driver")
+        return lambda t, params, dtype: driver_value(g, t, params, dtype)
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        ell = driver_value(g, t, params, dtype)
-        return jnp.stack([d @ d - ell * ell])
-
-    return Joint(label("distance_driver", body_i, body_j), (body_i, body_j), 1, fn,
-                 ("driver",), "planar")
+    return _distance_joint("distance_driver", body_i, body_j, s_i, s_j, length_of, "driver")
 
 
 def translation_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0),
