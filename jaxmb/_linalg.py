@@ -5,8 +5,10 @@ Three ways to solve J dq = -r, chosen by shape (see ``choose_solver``):
 ``gauss``  unrolled Gaussian elimination with partial pivoting, for square n <= 4. No library
            call, so under vmap it fuses into plain vector arithmetic (measured 2-5x faster than
            LAPACK-backed LU for n = 2..3 on the CPU).
-``lu``     LU with partial pivoting (``jax.scipy.linalg.lu_factor``) for larger square systems;
-           the factors can be kept and reused for several steps (chord / Shamanskii Newton).
+``lu``     LU with partial pivoting for larger square systems. A full Newton step factors the
+           augmented matrix [J | -r] (one LAPACK getrf, which also carries out the forward
+           substitution) and back-substitutes; chord steps keep ``lu_factor``'s factors and
+           reuse them for several right-hand sides.
 ``lstsq``  SVD pseudo-inverse for non-square systems: least squares (m > n) or minimum norm
            (m < n).
 
@@ -96,6 +98,59 @@ def factor(J, solver: str) -> Factors:
     # Keep later solves well defined so no inf/NaN appears in this or any other lane.
     lu = jnp.where(singular, jnp.eye(n, dtype=J.dtype), lu)
     return Factors(lu, piv.astype(jnp.int32), row, col, singular)
+
+
+_UNROLL_MAX_N = 16  # back substitution unrolled up to here, a fori_loop above (compile time)
+
+
+def back_substitute(U, y):
+    """x with triu(U) x = y, for one upper-triangular (n, n) U with a nonzero diagonal.
+
+    Entries of U below the diagonal are ignored (they may hold L, as LAPACK packs it).
+    """
+    n = y.shape[0]
+    if n <= _UNROLL_MAX_N:
+        x = [None] * n
+        for k in reversed(range(n)):
+            s = y[k]
+            for j in range(k + 1, n):
+                s = s - U[k, j] * x[j]
+            x[k] = s / U[k, k]
+        return jnp.stack(x) if n else y
+
+    def body(i, x):
+        k = n - 1 - i
+        # x[j] is still zero for j <= k, so the full row dot product only sees the U part
+        return x.at[k].set((y[k] - jnp.dot(U[k], x)) / U[k, k])
+
+    return jax.lax.fori_loop(0, n, body, jnp.zeros_like(y))
+
+
+def _lu_augmented(A, b):
+    """Solve square A x = b by one LU of [A | b] and back substitution: (x, singular)."""
+    n = A.shape[0]
+    eps = jnp.finfo(A.dtype).eps
+    # For the n x (n + 1) matrix, getrf pivots on the first n columns only and carries b
+    # along: the last column of the packed factors is L^-1 P b.
+    lu = jax.lax.linalg.lu(jnp.concatenate([A, b[:, None]], axis=1))[0]
+    U, y = lu[:, :n], lu[:, n]
+    singular = ~(jnp.min(jnp.abs(jnp.diagonal(U))) > n * eps)
+    U = jnp.where(singular, jnp.eye(n, dtype=A.dtype), U)  # no inf/NaN in any lane
+    return back_substitute(U, jnp.where(singular, 0.0, y)), singular
+
+
+def newton_step(J, r, solver: str):
+    """dq with J dq = -r for one square J, from scratch ("gauss" or "lu"); zero if singular."""
+    Js, row, col = equilibrate(J)
+    b = -r * row
+    if solver == "gauss":
+        y, singular = _gauss_solve(Js, b)
+    elif solver == "lu":
+        y, singular = _lu_augmented(Js, b)
+    else:
+        raise ValueError(f"newton_step: unknown square solver {solver!r}")
+    dq = y * col
+    return jnp.where(singular, jnp.zeros_like(dq), dq), singular
 
 
 def solve(fac: Factors, r, solver: str):

@@ -184,55 +184,77 @@ def _jacobian(f, q):
     """C_q at q (zeroed if not finite), its infinity norm, and whether it was finite."""
     J = jax.jacfwd(f)(q)
     finite = jnp.all(jnp.isfinite(J))
-    scale = jnp.max(jnp.sum(jnp.abs(J), axis=1))
+    scale = jnp.max(jnp.sum(jnp.abs(J), axis=1)) if J.size else jnp.zeros((), J.dtype)
     return jnp.where(finite, J, 0.0), scale, finite
 
 
-def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, converged, dq, singular,
-                 j_finite) -> _State:
-    """Stop lane st at q_k, or take one step from it. All arrays of one lane.
+def _residual(f, q):
+    """C at q, its max-norm and whether it is finite (one lane)."""
+    r = f(q)
+    return r, _inf_norm(r), jnp.all(jnp.isfinite(r))
 
-    ``converged`` was decided from C at q_k alone; ``dq`` and ``singular`` come from the
-    linear solve with the C_q of the last refresh, which a converged lane does not need.
+
+def _tolerance(atol, rtol, scale, q):
+    return atol + rtol * scale * jnp.maximum(1.0, _inf_norm(q))
+
+
+def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, tol, dq, singular,
+                 j_finite):
+    """One pass for one lane at q_k: stop it, or step to q_{k+1} and evaluate C there.
+
+    ``tol`` comes from the C_q just evaluated at q_k (or kept, for chord steps), ``dq`` and
+    ``singular`` from the linear solve with it. Returns the new state and C at the lane's
+    (possibly new) q, its max-norm and finiteness.
     """
     q = st.q
+    converged = r_finite & (rnorm <= tol)
     out_of_iters = st.k >= cfg.max_iter
     r_safe = jnp.where(r_finite, r, 0.0)
     q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
-    step_ok = jnp.all(jnp.isfinite(q_new))
-    finite = r_finite & (converged | j_finite)
-
+    r_new, rnorm_new, r_new_finite = _residual(f, q_new)
+    step_ok = jnp.all(jnp.isfinite(q_new)) & r_new_finite
+    # C at q_{k+1} decides at once whether q_{k+1} solves, with the tolerance of C_q at q_k,
+    # so the pass that finishes a lane needs no further Jacobian.
+    conv_new = rnorm_new <= tol
     status = jnp.where(
         ~r_finite, Status.NONFINITE,
         jnp.where(converged, Status.CONVERGED,
                   jnp.where(out_of_iters, Status.MAX_ITERATIONS,
                             jnp.where(~j_finite, Status.NONFINITE,
                                       jnp.where(singular, Status.SINGULAR_JACOBIAN,
-                                                jnp.where(step_ok, _RUNNING,
-                                                          Status.NONFINITE))))))
+                                                jnp.where(~step_ok, Status.NONFINITE,
+                                                          jnp.where(conv_new, Status.CONVERGED,
+                                                                    _RUNNING)))))))
     status = status.astype(jnp.int32)
-    update = status == _RUNNING
-    # When C or C_q is not finite at q_k, q_k is no use to anyone: hand back q_{k-1}, the last
-    # iterate where both were finite, with its residual norm (inf if q0 itself is bad).
-    return _State(
-        q=jnp.where(update, q_new, jnp.where(finite, q, st.q_prev)),
-        q_prev=q,
-        k=st.k + update.astype(jnp.int32),
+    stepped = r_finite & ~converged & ~out_of_iters & j_finite & ~singular & step_ok
+    # q_k is returned when C is not finite at q_k (only q0 can be: a later iterate with a
+    # non-finite C is never accepted) or C_q is not finite there: then q_{k-1}, the last
+    # iterate where both were finite, goes back, with its residual norm (inf for q0).
+    bad_here = ~r_finite | (~converged & ~out_of_iters & ~j_finite)
+    q_out = jnp.where(stepped, q_new, jnp.where(bad_here, st.q_prev, q))
+    failed_step = r_finite & ~converged & ~out_of_iters & j_finite & ~singular & ~step_ok
+    new = _State(
+        q=q_out,
+        q_prev=jnp.where(stepped, q, st.q_prev),
+        k=st.k + (stepped | failed_step).astype(jnp.int32),
         status=status,
-        residual_norm=jnp.where(r_finite, rnorm, st.residual_norm),
-        step_norm=jnp.where(update, _inf_norm(dq), st.step_norm),
+        residual_norm=jnp.where(stepped, rnorm_new,
+                                jnp.where(r_finite & ~bad_here, rnorm, st.residual_norm)),
+        step_norm=jnp.where(stepped | failed_step, _inf_norm(dq), st.step_norm),
     )
+    return new, jnp.where(stepped, r_new, r), jnp.where(stepped, rnorm_new, rnorm), \
+        jnp.where(stepped, True, r_finite)
 
 
-def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, rtol, k_stop):
-    """Advance every lane of ``state`` until it stops or has taken ``k_stop`` updates.
+def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, rtol,
+               exit_active):
+    """Advance the lanes of ``state`` (leading axis) until none is running, or until at most
+    ``exit_active`` are (then the caller repacks the running ones into fewer lanes).
 
-    The loop runs while any lane is active; finished lanes are carried unchanged. Each pass
-    evaluates C at every lane's q_k and decides convergence from it (the scale of the
-    tolerance comes from the last C_q); C_q is evaluated and factored only when some lane
-    still has to step, and with ``cfg.jacobian_every = k`` only every k-th step (chord steps
-    reuse the kept factors in between). So the pass in which the last lanes converge costs one
-    evaluation of C, not a Jacobian and a factorisation.
+    Each pass evaluates C_q at every lane's q_k, solves for the Newton step, takes it and
+    evaluates C at q_{k+1}, which also decides convergence there; finished lanes are carried
+    unchanged. With ``cfg.jacobian_every = k > 1`` C_q is evaluated and factored only every
+    k-th pass (chord steps reuse the kept factors in between).
     """
 
     def f(q):
@@ -245,52 +267,64 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
     per_matrix = cfg.per_matrix and cfg.solver == "lu"  # "gauss" makes no LAPACK call
     lanes = (lambda fn: (lambda *a: jax.lax.map(lambda x: fn(*x), a))) if per_matrix \
         else jax.vmap
-    _jacobians = jax.vmap(lambda q: _jacobian(f, q))
+    jacobians = jax.vmap(lambda q: _jacobian(f, q))
+    tolerances = jax.vmap(lambda s, q: _tolerance(atol, rtol, s, q))
+    chord = cfg.jacobian_every > 1
 
-    def refresh_all(q):
-        J, scale, finite = _jacobians(q)
+    def newton_steps(q, r):
+        """Fresh C_q at every lane and the full Newton step from it."""
+        J, scale, j_finite = jacobians(q)
+        tol = tolerances(scale, q)
         if cfg.solver == "lstsq":
-            keep = (J, _linalg.svd_lanes(J))
+            dq, singular = jax.vmap(_linalg.lstsq_step)(J, _linalg.svd_lanes(J), r, tol)
         else:
-            keep = lanes(lambda J_: _linalg.factor(J_, cfg.solver))(J)
-        return keep, scale, finite
+            dq, singular = lanes(lambda J_, r_: _linalg.newton_step(J_, r_, cfg.solver))(J, r)
+        return dq, singular, scale, j_finite, tol
 
-    def solve_all(keep, r, tol):
-        if cfg.solver == "lstsq":
-            J, usv = keep
-            return jax.vmap(_linalg.lstsq_step)(J, usv, r, tol)
-        return lanes(lambda k, r_: _linalg.solve(k, r_, cfg.solver))(keep, r)
+    def refresh(q):
+        J, scale, j_finite = jacobians(q)
+        return lanes(lambda J_: _linalg.factor(J_, cfg.solver))(J), scale, j_finite
 
     update_all = jax.vmap(functools.partial(_lane_update, f, cfg))
 
-    def active_of(st):
-        return (st.status == _RUNNING) & (st.k < k_stop)
+    def running(st):
+        return st.status == _RUNNING
 
     def cond(carry):
-        st = carry[0]
-        return jnp.any(active_of(st))
+        count = jnp.sum(running(carry[0]).astype(jnp.int32))
+        return (count > 0) & (count > exit_active)
 
     def body(carry):
-        st, keep, scale, j_finite, age = carry
-        active = active_of(st)
-        r = jax.vmap(f)(st.q)
-        rnorm = jnp.max(jnp.abs(r), axis=1) if r.shape[1] else jnp.zeros((B,), r.dtype)
-        r_finite = jnp.all(jnp.isfinite(r), axis=1)
-        tol = atol + rtol * scale * jnp.maximum(1.0, jnp.max(jnp.abs(st.q), axis=1))
-        converged = r_finite & (rnorm <= tol)
-        need = active & r_finite & ~converged & (st.k < cfg.max_iter)
-        refresh = jnp.any(need) & (age >= cfg.jacobian_every)
-        keep, scale, j_finite = jax.lax.cond(
-            refresh, refresh_all, lambda q: (keep, scale, jnp.ones_like(j_finite)), st.q)
-        dq, singular = solve_all(keep, jnp.where(r_finite[:, None], r, 0.0), tol)
-        new = update_all(st, r, rnorm, r_finite, converged, dq, singular, j_finite)
-        st = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b), new, st)
-        age = jnp.where(refresh, 0, age) + jnp.any(need).astype(jnp.int32)
-        return st, keep, scale, j_finite, age
+        st, r, rnorm, r_finite, keep, scale, j_finite, age = carry
+        active = running(st)
+        r_in = jnp.where(r_finite[:, None], r, 0.0)
+        if chord:
+            redo = age >= cfg.jacobian_every
+            keep, scale, j_finite = jax.lax.cond(
+                redo, refresh, lambda q: (keep, scale, j_finite), st.q)
+            tol = tolerances(scale, st.q)
+            dq, singular = lanes(lambda k_, r_: _linalg.solve(k_, r_, cfg.solver))(keep, r_in)
+            age = jnp.where(redo, 1, age + 1)
+        else:
+            dq, singular, scale, j_finite, tol = newton_steps(st.q, r_in)
+        new, r2, rn2, rf2 = update_all(st, r, rnorm, r_finite, tol, dq, singular, j_finite)
 
-    keep, scale, j_finite = refresh_all(state.q)
-    carry = (state, keep, scale, j_finite, jnp.zeros((), jnp.int32))
+        def pick(a, b):
+            return jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b)
+
+        st = jax.tree_util.tree_map(pick, new, st)
+        return (st, pick(r2, r), pick(rn2, rnorm), pick(rf2, r_finite), keep, scale, j_finite,
+                age)
+
+    r, rnorm, r_finite = jax.vmap(lambda q: _residual(f, q))(state.q)
+    if chord:
+        keep, scale, j_finite = jax.eval_shape(refresh, state.q)
+        keep, scale, j_finite = jax.tree_util.tree_map(
+            lambda s: jnp.zeros(s.shape, s.dtype), (keep, scale, j_finite))
+    else:
+        keep, scale, j_finite = (), jnp.zeros((B,), state.q.dtype), jnp.ones((B,), bool)
+    age = jnp.asarray(cfg.jacobian_every, jnp.int32)  # the first pass evaluates C_q
+    carry = (state, r, rnorm, r_finite, keep, scale, j_finite, age)
     return jax.lax.while_loop(cond, body, carry)[0]
 
 
@@ -325,7 +359,7 @@ def _solve_one(cons: Constraints, cfg: _Config, q0, t, params, atol, rtol):
     """Newton solve of one guess (traceable); the returned q is differentiable."""
     q0_, t_, params_ = jax.lax.stop_gradient((q0, t, params))
     st = _run_lanes(cons, cfg, _init_state(q0_[None]), t_, params_, atol, rtol,
-                    jnp.asarray(cfg.max_iter + 1, jnp.int32))
+                    jnp.zeros((), jnp.int32))
     st = jax.tree_util.tree_map(lambda a: a[0], st)
     q = _implicit(cons, st.q, t, params)
     return Solution(q, st.status, st.k, st.residual_norm, st.step_norm)
@@ -358,8 +392,8 @@ def _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol):
 
 
 @functools.partial(jax.jit, static_argnames=("cons", "cfg"))
-def _segment_jit(cons, cfg, state, t, params, atol, rtol, k_stop):
-    return _run_lanes(cons, cfg, state, t, params, atol, rtol, k_stop)
+def _segment_jit(cons, cfg, state, t, params, atol, rtol, exit_active):
+    return _run_lanes(cons, cfg, state, t, params, atol, rtol, exit_active)
 
 
 # --------------------------------------------------------------------------------------------
@@ -476,8 +510,8 @@ solve.__doc__ = """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one 
     """
 
 
-# Iteration counts at which solve_batch stops to pack the still-running guesses together.
-_STAGES = (8, 16, 32, 64, 128, 256)
+# A chunk returns to the host for repacking once its running guesses are down to this fraction.
+_EXIT_FRACTION = 0.75
 _SMALL_CHUNK = 64
 _MAX_CHUNK = 4096
 _DEFAULT_MEMORY = 256 * 2**20
@@ -544,28 +578,34 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                    np.zeros(B, dtype))
     pending = np.arange(B)
     n_dev = 1 if mesh is None else mesh.devices.size
-    for k_stop in _stages(cfg.max_iter):
-        if pending.size == 0:
-            break
-        # Few guesses left: one small chunk on one device; otherwise chunk_size lanes per
-        # device, each device running its own loop (so its stragglers are its own).
-        few = pending.size <= _SMALL_CHUNK * n_dev
-        per_device = min(_SMALL_CHUNK, chunk_size) if few else chunk_size
-        sharded = mesh is not None and not few
-        size = per_device * n_dev if sharded else per_device
+    small = min(_SMALL_CHUNK, chunk_size)
+    rounds = 0
+    while pending.size:
+        rounds += 1
+        # Big chunks (chunk_size lanes per device, each device running its own loop) while
+        # the running guesses fill them at least half; then chunks of `small` lanes.
+        big = pending.size * 2 >= chunk_size * n_dev and chunk_size > small
+        sharded = mesh is not None and pending.size > small
+        size = (chunk_size if big else small) * (n_dev if sharded else 1)
+        # Each chunk stops once a quarter of its guesses have finished, and its survivors are
+        # packed into fewer chunks; the last chunk (and chord runs, whose refresh schedule
+        # must not depend on the other guesses) runs to the end.
+        last = pending.size <= size
         outs = []
         for lo in range(0, pending.size, size):
             idx = pending[lo:lo + size]
+            exit_active = np.int32(0 if last or cfg.jacobian_every > 1
+                                   else (idx.size * _EXIT_FRACTION) // (n_dev if sharded else 1))
             chunk = _gather(state, idx, size)
             if sharded:
                 out = _segment_sharded(cons, cfg, mesh, _put_sharded(chunk, mesh), t, params,
-                                       atol, rtol, np.int32(k_stop))
+                                       atol, rtol, exit_active)
             else:
-                out = _segment_jit(cons, cfg, chunk, t, params, atol, rtol, np.int32(k_stop))
+                out = _segment_jit(cons, cfg, chunk, t, params, atol, rtol, exit_active)
             outs.append((idx, out))
         for i, (idx, out) in enumerate(outs):
             _scatter(state, idx, out)
-            report(k_stop, i + 1, len(outs), state.status)
+            report(rounds, i + 1, len(outs), state.status)
         pending = pending[state.status[pending] == _RUNNING]
     fields = [state.q, state.status, state.k, state.residual_norm, state.step_norm]
     if out_sharding is not None:
@@ -582,10 +622,12 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
     guess has its own status, and a failed guess never changes the result of another.
 
     How it runs: the guesses go through one compiled kernel in chunks of ``chunk_size`` lanes.
-    After 8, 16, 32, ... iterations the guesses still running are packed into fresh chunks, so
-    a few slow guesses never keep the whole batch iterating. Chunk sizes are fixed powers of
-    two, so a new batch size reuses the compiled kernel instead of recompiling, and memory
-    stays bounded by the chunk, whatever B is.
+    A chunk returns once a quarter of its guesses have finished, and the guesses still running
+    are packed into fewer chunks (of 64 lanes once they no longer half fill a big one), so
+    finished and slow guesses never keep a whole chunk iterating. Chunk sizes are fixed powers
+    of two, so a new batch size reuses the compiled kernel instead of recompiling, and memory
+    stays bounded by the chunk, whatever B is. With ``jacobian_every > 1`` chunks run to the
+    end instead (a guess's chord schedule must not depend on the others).
 
     Called inside a user's ``jit`` or ``grad`` (traced arguments), it falls back to one
     ``jax.vmap`` of :func:`solve`: differentiable, but every guess then runs as long as the
@@ -602,12 +644,13 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
       devices: ``None`` (one device, or the devices ``q0s`` is already sharded over), ``"all"``
         (``jax.devices()``), or a list of devices. The guesses are spread over the devices,
         ``chunk_size`` lanes per device per call, each device iterating on its own lanes; a
-        batch that does not divide evenly is padded and the padding removed. Statuses and
-        iteration counts equal the single-device run's. The floats are bit for bit the same
-        for small square systems (n <= 4); on CPU devices, systems that need LAPACK (LU for
-        n > 4, SVD when m != n) run one matrix per call in the sharded program (jaxlib's
-        batched CPU kernels can deadlock across host devices) and agree to a few ulps. A
-        ``q0s`` that is a sharded ``jax.Array`` gives
+        batch that does not divide evenly is padded and the padding removed. The sharded
+        program is compiled apart from the single-device one, and XLA may round its lane
+        arithmetic differently in the last bit (and on CPU devices, systems that need LAPACK
+        run one matrix per call there: jaxlib's batched CPU kernels can deadlock across host
+        devices). So guesses where Newton is well conditioned end with the same status and
+        iteration count and floats equal to a few ulps; a guess that wanders chaotically for
+        many iterations may take another path. A ``q0s`` that is a sharded ``jax.Array`` gives
         results with the same sharding.
     """
 
@@ -665,7 +708,7 @@ def _put_sharded(chunk, mesh):
 
 
 @functools.partial(jax.jit, static_argnames=("cons", "cfg", "mesh"))
-def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, k_stop):
+def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, exit_active):
     """_run_lanes on every device's share of the lanes, each device with its own loop."""
     from jax.sharding import PartitionSpec
 
@@ -674,15 +717,10 @@ def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, k_stop):
     cfg = cfg._replace(per_matrix=mesh.devices.flat[0].platform == "cpu")
 
     def local(st):
-        return _run_lanes(cons, cfg, st, t, params, atol, rtol, k_stop)
+        return _run_lanes(cons, cfg, st, t, params, atol, rtol, exit_active)
 
     return jax.shard_map(local, mesh=mesh, in_specs=(specs,), out_specs=specs,
                          check_vma=False)(state)
-
-
-def _stages(max_iter):
-    stops = [s for s in _STAGES if s <= max_iter] + [max_iter + 1]
-    return sorted(set(stops))
 
 
 def _gather(state, idx, size):
@@ -707,7 +745,7 @@ def _scatter(state, idx, out):
 
 def _progress_reporter(progress, total):
     if callable(progress):
-        def report(k_stop, i, n_chunks, status):
+        def report(rounds, i, n_chunks, status):
             progress(int(np.sum(status != _RUNNING)), total)
         return report
     if not progress:
@@ -718,13 +756,13 @@ def _progress_reporter(progress, total):
     start = time.perf_counter()
     last = [start]
 
-    def report(k_stop, i, n_chunks, status):
+    def report(rounds, i, n_chunks, status):
         now = time.perf_counter()
         if now - start < 2.0 or (now - last[0] < 1.0 and i < n_chunks):
             return
         last[0] = now
         done = int(np.sum(status != _RUNNING))
-        print(f"\rsolve_batch: {done:,}/{total:,} guesses finished (iterations <= {k_stop}, "
+        print(f"\rsolve_batch: {done:,}/{total:,} guesses finished (round {rounds}, "
               f"chunk {i}/{n_chunks}), {now - start:.1f} s", end="", file=sys.stderr,
               flush=True)
         if i == n_chunks and done == total:

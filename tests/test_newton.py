@@ -318,10 +318,15 @@ def test_chunking_and_packing_do_not_change_results():
     assert int(ref.status[18]) == Status.NONFINITE
     for chunk in (64, 1000, 4096):
         other = jaxmb.solve_batch(m.constraints, q0s, params=m.params, chunk_size=chunk)
-        # statuses and counts exactly; floats to rounding (XLA may vectorise a reduction
-        # differently for another chunk shape)
-        for a, b in zip(_batch_fields(ref), _batch_fields(other), strict=True):
+        # statuses and counts exactly; floats to rounding (XLA may vectorise a loop
+        # differently for another chunk shape). The last step is a small difference of O(|q|)
+        # numbers, so it carries rounding of the size of an ulp of q.
+        fields_ref, fields_other = _batch_fields(ref), _batch_fields(other)
+        for a, b in zip(fields_ref[:4], fields_other[:4], strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=0)
+        q_scale = np.nanmax(np.abs(np.where(np.isfinite(ref.q), ref.q, np.nan)), axis=1)
+        np.testing.assert_array_less(np.abs(fields_ref[4] - fields_other[4]),
+                                     8 * np.finfo(float).eps * np.maximum(1.0, q_scale) + 1e-300)
     # the same guesses solved one by one through the traced vmap path agree too
     traced = jax.jit(lambda q: jaxmb.solve_batch(m.constraints, q, params=m.params))(q0s[:300])
     for a, b in zip(_batch_fields(ref), _batch_fields(traced), strict=True):
