@@ -292,7 +292,13 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
 
     def cond(carry):
         count = jnp.sum(running(carry[0]).astype(jnp.int32))
-        return (count > 0) & (count > exit_active)
+        keep_going = count > exit_active
+        if chord:
+            # Hand back only between chord cycles: every running lane has then taken a multiple
+            # of jacobian_every steps, so the refresh that starts the next call falls where its
+            # own schedule puts one, whatever the other lanes did.
+            keep_going = keep_going | (carry[-1] != cfg.jacobian_every)
+        return (count > 0) & keep_going
 
     def body(carry):
         st, r, rnorm, r_finite, keep, scale, j_finite, age = carry
@@ -517,7 +523,8 @@ _MAX_CHUNK = 4096
 _DEFAULT_MEMORY = 256 * 2**20
 
 
-_CACHE_TARGET = 4 * 2**20  # bytes of working set per chunk that still run at cache speed
+_CACHE_TARGET = 16 * 2**20  # working set per chunk: larger chunks pay less per-call overhead,
+# smaller ones stay in cache; 16 MiB was the best of 4-32 MiB on the benchmark problems
 
 
 def _chunk_size(m, n, itemsize, memory_budget):
@@ -588,13 +595,12 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
         sharded = mesh is not None and pending.size > small
         size = (chunk_size if big else small) * (n_dev if sharded else 1)
         # Each chunk stops once a quarter of its guesses have finished, and its survivors are
-        # packed into fewer chunks; the last chunk (and chord runs, whose refresh schedule
-        # must not depend on the other guesses) runs to the end.
+        # packed into fewer chunks; the last chunk runs to the end.
         last = pending.size <= size
         outs = []
         for lo in range(0, pending.size, size):
             idx = pending[lo:lo + size]
-            exit_active = np.int32(0 if last or cfg.jacobian_every > 1
+            exit_active = np.int32(0 if last
                                    else (idx.size * _EXIT_FRACTION) // (n_dev if sharded else 1))
             chunk = _gather(state, idx, size)
             if sharded:
@@ -626,8 +632,8 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
     are packed into fewer chunks (of 64 lanes once they no longer half fill a big one), so
     finished and slow guesses never keep a whole chunk iterating. Chunk sizes are fixed powers
     of two, so a new batch size reuses the compiled kernel instead of recompiling, and memory
-    stays bounded by the chunk, whatever B is. With ``jacobian_every > 1`` chunks run to the
-    end instead (a guess's chord schedule must not depend on the others).
+    stays bounded by the chunk, whatever B is. With ``jacobian_every > 1`` a chunk hands back
+    only between chord cycles, so a guess's refresh schedule never depends on the others.
 
     Called inside a user's ``jit`` or ``grad`` (traced arguments), it falls back to one
     ``jax.vmap`` of :func:`solve`: differentiable, but every guess then runs as long as the
