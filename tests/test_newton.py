@@ -398,3 +398,60 @@ def test_memory_budget_bounds_the_chunk():
     small = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, memory_budget=1)
     big = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
     np.testing.assert_allclose(np.asarray(small.q), np.asarray(big.q), rtol=0, atol=1e-14)
+
+
+# ------------------------------------------------------------------ the LU step of square n > 4
+
+
+@pytest.mark.parametrize("n", [5, 16, 17, 40])  # unrolled back substitution to 16, a loop above
+def test_augmented_lu_step_matches_numpy(rng, n):
+    from jaxmb import _linalg
+
+    B = 20
+    J = rng.normal(size=(B, n, n)) + n * np.eye(n)
+    J[:, 0] *= 1e6  # a badly scaled row: equilibration keeps it regular
+    r = rng.normal(size=(B, n))
+    dq, singular = jax.jit(jax.vmap(lambda a, b: _linalg.newton_step(a, b, "lu")))(J, r)
+    assert not np.asarray(singular).any()
+    np.testing.assert_allclose(np.asarray(dq), -np.linalg.solve(J, r[..., None])[..., 0],
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_augmented_lu_step_flags_singular_lanes_only(rng):
+    from jaxmb import _linalg
+
+    n = 7
+    J = rng.normal(size=(3, n, n)) + n * np.eye(n)
+    J[1, 4] = 2.0 * J[1, 2]  # rank deficient
+    J[2, :, 3] = 0.0  # a zero column
+    r = rng.normal(size=(3, n))
+    dq, singular = jax.vmap(lambda a, b: _linalg.newton_step(a, b, "lu"))(J, r)
+    assert list(np.asarray(singular)) == [False, True, True]
+    assert np.isfinite(np.asarray(dq)).all()
+    np.testing.assert_array_equal(np.asarray(dq[1:]), 0.0)
+    np.testing.assert_allclose(np.asarray(dq[0]), -np.linalg.solve(J[0], r[0]), rtol=1e-12)
+
+
+def test_float32_lu_batch_converges_and_isolates_a_nan_guess(rng):
+    m = jaxmb.models.slider_crank()
+    q0s = (m.q0 + 0.05 * rng.normal(size=(300, 9))).astype(np.float32)
+    q0s[5] = np.nan
+    sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
+    assert sols.q.dtype == jnp.float32
+    status = np.asarray(sols.status)
+    assert status[5] == Status.NONFINITE
+    assert (np.delete(status, 5) == Status.CONVERGED).all()
+    _assert_good_unaffected(m.constraints, [(i, q0s[i]) for i in (0, 1, 299)], sols, m.params)
+
+
+def test_ninety_coordinates_solve_and_repacking_keeps_counts(rng):
+    m = jaxmb.models.closed_chain(30)  # n = 90: the loop back substitution, 64-lane chunks
+    q0s = m.q0 + 0.1 * rng.normal(size=(300, 90))
+    ref = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
+    assert np.asarray(ref.converged).all()
+    C = jax.vmap(lambda q: m.constraints(q, 0.0, m.params))(ref.q)
+    assert float(jnp.max(jnp.abs(C))) < 1e-12
+    # a batch that runs in one chunk to the end against one repacked in many rounds
+    one = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, chunk_size=512)
+    np.testing.assert_array_equal(np.asarray(one.iterations), np.asarray(ref.iterations))
+    np.testing.assert_allclose(np.asarray(one.q), np.asarray(ref.q), rtol=0, atol=1e-13)
