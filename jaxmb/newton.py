@@ -1,12 +1,13 @@
 """Newton-Raphson position analysis: solve C(q, t) = 0 for q, one guess or many.
 
-The kernel is a ``lax.while_loop`` written for one guess; batches come from ``jax.vmap``.
-Every guess ends with an honest :class:`Status`; a NaN never counts as converged, and a guess
-that fails keeps its last finite iterate without touching any other guess of the batch.
+The kernel (``_run_lanes``) is a ``lax.while_loop`` over a chunk of guesses ("lanes"), each
+pass written for one lane and batched by ``jax.vmap``; a single solve is a chunk of one. Every
+guess ends with an honest :class:`Status`; a NaN never counts as converged, and a guess that
+fails keeps its last finite iterate without touching any other guess of the batch.
 
 Differentiation: the solved ``q`` is differentiable with respect to ``t`` and ``params`` through
-the implicit function theorem (``jax.lax.custom_root``): one linear solve with C_q at the
-solution, never back-propagation through the iterations.
+the implicit function theorem (a ``jax.custom_jvp``, ``_implicit``): one linear solve with C_q
+at the solution, never back-propagation through the iterations.
 """
 
 from __future__ import annotations
