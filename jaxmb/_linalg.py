@@ -136,7 +136,7 @@ def _lu_augmented(A, b):
     U, y = lu[:, :n], lu[:, n]
     singular = ~(jnp.min(jnp.abs(jnp.diagonal(U))) > n * eps)
     U = jnp.where(singular, jnp.eye(n, dtype=A.dtype), U)  # no inf/NaN in any lane
-    return back_substitute(U, jnp.where(singular, 0.0, y)), singular
+    return back_substitute(U, y), singular  # the caller zeroes a singular lane's step
 
 
 def newton_step(J, r, solver: str):

@@ -203,48 +203,42 @@ def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, tol, dq, singu
                  j_finite):
     """One pass for one lane at q_k: stop it, or step to q_{k+1} and evaluate C there.
 
-    ``tol`` comes from the C_q just evaluated at q_k (or kept, for chord steps), ``dq`` and
-    ``singular`` from the linear solve with it. Returns the new state and C at the lane's
-    (possibly new) q, its max-norm and finiteness.
+    ``r`` is C at q_k (zeroed where not finite), ``tol`` comes from the C_q just evaluated at
+    q_k (or kept, for chord steps), ``dq`` and ``singular`` from the linear solve with it.
+    Returns the new state and C at the lane's (possibly new) q, its max-norm and finiteness.
     """
     q = st.q
     converged = r_finite & (rnorm <= tol)
     out_of_iters = st.k >= cfg.max_iter
-    r_safe = jnp.where(r_finite, r, 0.0)
-    q_new = _backtrack(f, q, r_safe, dq) if cfg.damped else q + dq
+    q_new = _backtrack(f, q, r, dq) if cfg.damped else q + dq
     r_new, rnorm_new, r_new_finite = _residual(f, q_new)
     step_ok = jnp.all(jnp.isfinite(q_new)) & r_new_finite
     # C at q_{k+1} decides at once whether q_{k+1} solves, with the tolerance of C_q at q_k,
     # so the pass that finishes a lane needs no further Jacobian.
     conv_new = rnorm_new <= tol
-    status = jnp.where(
-        ~r_finite, Status.NONFINITE,
-        jnp.where(converged, Status.CONVERGED,
-                  jnp.where(out_of_iters, Status.MAX_ITERATIONS,
-                            jnp.where(~j_finite, Status.NONFINITE,
-                                      jnp.where(singular, Status.SINGULAR_JACOBIAN,
-                                                jnp.where(~step_ok, Status.NONFINITE,
-                                                          jnp.where(conv_new, Status.CONVERGED,
-                                                                    _RUNNING)))))))
-    status = status.astype(jnp.int32)
-    stepped = r_finite & ~converged & ~out_of_iters & j_finite & ~singular & step_ok
+    wants_step = r_finite & ~converged & ~out_of_iters
+    tried = wants_step & j_finite & ~singular
+    stepped = tried & step_ok
+    status = jnp.select(
+        [~r_finite, converged, out_of_iters, ~j_finite, singular, ~step_ok, conv_new],
+        [Status.NONFINITE, Status.CONVERGED, Status.MAX_ITERATIONS, Status.NONFINITE,
+         Status.SINGULAR_JACOBIAN, Status.NONFINITE, Status.CONVERGED],
+        _RUNNING).astype(jnp.int32)
     # q_k is returned when C is not finite at q_k (only q0 can be: a later iterate with a
     # non-finite C is never accepted) or C_q is not finite there: then q_{k-1}, the last
     # iterate where both were finite, goes back, with its residual norm (inf for q0).
-    bad_here = ~r_finite | (~converged & ~out_of_iters & ~j_finite)
-    q_out = jnp.where(stepped, q_new, jnp.where(bad_here, st.q_prev, q))
-    failed_step = r_finite & ~converged & ~out_of_iters & j_finite & ~singular & ~step_ok
+    bad_here = ~r_finite | (wants_step & ~j_finite)
     new = _State(
-        q=q_out,
+        q=jnp.where(stepped, q_new, jnp.where(bad_here, st.q_prev, q)),
         q_prev=jnp.where(stepped, q, st.q_prev),
-        k=st.k + (stepped | failed_step).astype(jnp.int32),
+        k=st.k + tried.astype(jnp.int32),  # a step into non-finite C counts as taken
         status=status,
         residual_norm=jnp.where(stepped, rnorm_new,
                                 jnp.where(r_finite & ~bad_here, rnorm, st.residual_norm)),
-        step_norm=jnp.where(stepped | failed_step, _inf_norm(dq), st.step_norm),
+        step_norm=jnp.where(tried, _inf_norm(dq), st.step_norm),
     )
     return new, jnp.where(stepped, r_new, r), jnp.where(stepped, rnorm_new, rnorm), \
-        jnp.where(stepped, True, r_finite)
+        stepped | r_finite
 
 
 def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, rtol,
@@ -314,7 +308,8 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
             age = jnp.where(redo, 1, age + 1)
         else:
             dq, singular, scale, j_finite, tol = newton_steps(st.q, r_in)
-        new, r2, rn2, rf2 = update_all(st, r, rnorm, r_finite, tol, dq, singular, j_finite)
+        new, r2, rn2, rf2 = update_all(st, r_in, rnorm, r_finite, tol, dq, singular,
+                                       j_finite)
 
         def pick(a, b):
             return jnp.where(active.reshape((B,) + (1,) * (a.ndim - 1)), a, b)
