@@ -130,6 +130,27 @@ def make_jaxmb(fn):
     return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)))
 
 
+# XLA:CPU's older loop emitters compile gamma's stacked rows into faster code than the default
+# fusion emitters do (see the README); a user asks for them per function, through jit.
+LEGACY_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def legacy_emitters_supported():
+    """Whether this jaxlib accepts LEGACY_EMITTERS as jit compiler options."""
+    try:
+        jax.jit(lambda x: x + 1.0, compiler_options=LEGACY_EMITTERS).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - an unknown option is reported in several ways
+        return False
+    return True
+
+
+def make_jaxmb_legacy(fn):
+    """jaxmb as in make_jaxmb, compiled with XLA:CPU's legacy emitters."""
+    cons = jaxmb.Constraints(fn)
+    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)),
+                   compiler_options=LEGACY_EMITTERS)
+
+
 def make_jaxmb_soa(fn):
     """The same, for states stored as columns: q of shape (n, B), gamma out as (m, B)."""
     cons = jaxmb.Constraints(fn)
@@ -213,6 +234,8 @@ def bench_mechanism(name, spec, sizes, args, rng):
     sym, sym_build = make_sympy(build, n, params)
     peers = dict(jaxmb=make_jaxmb(fn), jaxmb_soa=make_jaxmb_soa(fn), hessian=make_hessian(fn, n),
                  sympy=sym)
+    if args.legacy:
+        peers["jaxmb_legacy"] = make_jaxmb_legacy(fn)
     rows = []
     for b in sizes:
         row = bench_size(peers, b, n, m, jparams, args, rng)
@@ -243,11 +266,16 @@ def bench_size(peers, b, n, m, jparams, args, rng):
     row["max_rel_diff_soa"] = _rel_diff(np.asarray(f_cols(qj_cols, qdj_cols, tj, jparams)).T,
                                         g_ref)
     row["max_rel_diff_sympy"] = _rel_diff(sym(q_cols, qd_cols, t).T, g_ref)
-    best = _best_times({
+    runs = {
         "jaxmb_s": lambda: f_rows(qj, qdj, tj, jparams).block_until_ready(),
         "jaxmb_soa_s": lambda: f_cols(qj_cols, qdj_cols, tj, jparams).block_until_ready(),
         "sympy_s": lambda: sym(q_cols, qd_cols, t),
-    }, args.min_time)
+    }
+    f_legacy = peers.get("jaxmb_legacy")
+    if f_legacy is not None:
+        row["max_rel_diff_legacy"] = _rel_diff(f_legacy(qj, qdj, tj, jparams), g_ref)
+        runs["jaxmb_legacy_s"] = lambda: f_legacy(qj, qdj, tj, jparams).block_until_ready()
+    best = _best_times(runs, args.min_time)
     row.update(best)
 
     # jax.hessian, materialised in chunks that keep the Hessian tensor within the budget
@@ -282,9 +310,12 @@ def _rel_diff(a, b):
 # ---------------------------------------------------------------------------------------------
 # report
 
-_HEADER = (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'jaxmb':>8} {'(n,B)':>8} {'sympy':>8}"
-           f" {'hessian':>10} | {'sympy/jaxmb':>11} {'hessian/jaxmb':>13} | {'compile':>7}"
-           f" {'max rel diff':>12}")
+def _header(legacy):
+    extra = f" {'legacy':>8}" if legacy else ""
+    extra_ratio = f" {'sympy/legacy':>12}" if legacy else ""
+    return (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'jaxmb':>8} {'(n,B)':>8}{extra}"
+            f" {'sympy':>8} {'hessian':>10} | {'sympy/jaxmb':>11}{extra_ratio}"
+            f" {'hessian/jaxmb':>13} | {'compile':>7} {'max rel diff':>12}")
 
 
 def _ns(seconds, batch):
@@ -292,21 +323,28 @@ def _ns(seconds, batch):
 
 
 def _print_row(r):
-    """One line: ns per state, and ratios of each peer to the faster jaxmb layout."""
+    """One line: ns per state, and ratios of each peer to the faster jaxmb layout (plain jit;
+    the legacy-emitter build has a ratio of its own)."""
     b = r["batch"]
     best = min(r["jaxmb_s"], r["jaxmb_soa_s"])
     star = "*" if r["hessian_timed_states"] < b else " "
-    diff = max(r["max_rel_diff_sympy"], r["max_rel_diff_hessian"], r["max_rel_diff_soa"])
+    diff = max(r["max_rel_diff_sympy"], r["max_rel_diff_hessian"], r["max_rel_diff_soa"],
+               r.get("max_rel_diff_legacy", 0.0))
+    legacy = "jaxmb_legacy_s" in r
+    extra = f" {_ns(r['jaxmb_legacy_s'], b)}" if legacy else ""
+    extra_ratio = f" {r['sympy_s'] / r['jaxmb_legacy_s']:11.2f}x" if legacy else ""
     print(f"{r['mechanism']:<13} {r['n']:>3} {b:>7.0e} | {_ns(r['jaxmb_s'], b)} "
-          f"{_ns(r['jaxmb_soa_s'], b)} {_ns(r['sympy_s'], b)} "
-          f"{1e9 * r['hessian_s'] / b:9.1f}{star} | {r['sympy_s'] / best:10.2f}x "
+          f"{_ns(r['jaxmb_soa_s'], b)}{extra} {_ns(r['sympy_s'], b)} "
+          f"{1e9 * r['hessian_s'] / b:9.1f}{star} | {r['sympy_s'] / best:10.2f}x{extra_ratio} "
           f"{r['hessian_s'] / best:12.1f}x | {r['jaxmb_compile_s']:6.2f}s {diff:12.1e}",
           flush=True)
 
 
 _NOTES = """\
 jaxmb: states as rows (B, n); (n,B): jaxmb with states as columns, the layout the sympy peer
-also gets. Ratios are against the faster of the two jaxmb layouts. hessian: jax.hessian
+also gets. Ratios are against the faster of the two jaxmb layouts. legacy (--legacy-emitters):
+jaxmb as rows, compiled with jax.jit(..., compiler_options={"xla_cpu_use_fusion_emitters":
+False}), XLA:CPU's older loop emitters. hessian: jax.hessian
 materialised per state, in chunks of at most --hessian-mem-gb; * = timed on the first
 --hessian-max-states states only and scaled to the batch (its chunks are independent, so the
 time is linear in the number of states). max rel diff: largest difference of any peer from
@@ -327,6 +365,8 @@ def main(argv=None):
                          "scale (it costs ~1 ms per state for the 30-coordinate chain)")
     ap.add_argument("--min-time", type=float, default=1.0,
                     help="seconds of repeated runs per timing (best of them is reported)")
+    ap.add_argument("--legacy-emitters", dest="legacy", action="store_true",
+                    help="also time jaxmb compiled with XLA:CPU's legacy loop emitters")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -341,8 +381,12 @@ def main(argv=None):
           f"{platform.python_version()}, numpy {np.__version__}, sympy {sp.__version__}")
     print("gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt; times in ns per state (best of "
           "repeats, after warm-up); ratios > 1 mean jaxmb is faster")
-    print(_HEADER)
-    print("-" * len(_HEADER))
+    if args.legacy and not legacy_emitters_supported():
+        print("this jaxlib does not accept xla_cpu_use_fusion_emitters; --legacy-emitters is off")
+        args.legacy = False
+    header = _header(args.legacy)
+    print(header)
+    print("-" * len(header))
     rng = np.random.default_rng(args.seed)
     rows = []
     for name in args.mechanisms:
