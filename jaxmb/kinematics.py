@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg
+from ._compile import kernel_jit
 from .constraints import Constraints, as_constraints
 from .newton import (
     _BATCH_AXIS,
@@ -108,13 +109,13 @@ def _like(v, q, name):
     return v.astype(q.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("cons",))
+@kernel_jit(static_argnames=("cons",))
 def _velocities_jit(cons, q, t, params):
     J = cons.C_q(q, t, params)
     return _factor(J)(cons.velocity_rhs(q, t, params))
 
 
-@functools.partial(jax.jit, static_argnames=("cons",))
+@kernel_jit(static_argnames=("cons",))
 def _accelerations_jit(cons, q, q_dot, t, params):
     J = cons.C_q(q, t, params)
     return _factor(J)(cons.acceleration_rhs(q, q_dot, t, params))
@@ -383,7 +384,7 @@ def _sweep(cons, q0, times, params, atol, rtol, max_iter, damped, predictor, sin
                              locked, lock_index, lock_time)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "max_iter", "damped", "predictor"))
+@kernel_jit(static_argnames=("cons", "max_iter", "damped", "predictor"))
 def _analysis_jit(cons, q0, times, params, atol, rtol, max_iter, damped, predictor,
                   singular_tol):
     atol, rtol = _resolve_tolerances(q0.dtype, atol, rtol)
@@ -489,14 +490,14 @@ def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, d
 _BATCH_STATIC = ("cons", "params_axis", "max_iter", "damped", "predictor")
 
 
-@functools.partial(jax.jit, static_argnames=_BATCH_STATIC)
+@kernel_jit(static_argnames=_BATCH_STATIC)
 def _analysis_batch_jit(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
                         predictor, singular_tol):
     return _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, max_iter, damped,
                          predictor, singular_tol)
 
 
-@functools.partial(jax.jit, static_argnames=_BATCH_STATIC + ("mesh",))
+@kernel_jit(static_argnames=_BATCH_STATIC + ("mesh",))
 def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rtol, max_iter,
                           damped, predictor, singular_tol):
     from jax.sharding import PartitionSpec as P

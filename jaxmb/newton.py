@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg
+from ._compile import kernel_jit
 from .constraints import Constraints, as_constraints
 
 __all__ = ["Status", "Solution", "solve", "solve_batch", "unique_solutions", "default_tolerances"]
@@ -381,19 +382,19 @@ def _resolve_tolerances(dtype, atol, rtol):
     return jnp.asarray(atol, dtype), jnp.asarray(rtol, dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+@kernel_jit(static_argnames=("cons", "cfg"))
 def _solve_jit(cons, cfg, q0, t, params, atol, rtol):
     atol, rtol = _resolve_tolerances(q0.dtype, atol, rtol)
     return _solve_one(cons, cfg, q0, t, params, atol, rtol)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+@kernel_jit(static_argnames=("cons", "cfg"))
 def _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol):
     atol, rtol = _resolve_tolerances(q0s.dtype, atol, rtol)
     return jax.vmap(lambda q0: _solve_one(cons, cfg, q0, t, params, atol, rtol))(q0s)
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "cfg"))
+@kernel_jit(static_argnames=("cons", "cfg"))
 def _segment_jit(cons, cfg, state, t, params, atol, rtol, exit_active):
     return _run_lanes(cons, cfg, state, t, params, atol, rtol, exit_active)
 
@@ -709,7 +710,7 @@ def _put_sharded(chunk, mesh):
     return _State(*(put(a) for a in chunk))
 
 
-@functools.partial(jax.jit, static_argnames=("cons", "cfg", "mesh"))
+@kernel_jit(static_argnames=("cons", "cfg", "mesh"))
 def _segment_sharded(cons, cfg, mesh, state, t, params, atol, rtol, exit_active):
     """_run_lanes on every device's share of the lanes, each device with its own loop."""
     from jax.sharding import PartitionSpec

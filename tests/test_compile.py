@@ -1,0 +1,86 @@
+"""jaxmb's kernel compilation (jaxmb/_compile.py): options probed, switchable, and never a
+change of results or an error under a user's transformations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmb
+from jaxmb import _compile
+
+
+def _slider_crank(q, t, p):
+    x1, y1, th1, x2, y2, th2, x3, y3, th3 = (q[i] for i in range(9))
+    a, b = p["l1"] / 2, p["l2"] / 2
+    return jnp.stack([
+        x1 - a * jnp.cos(th1), y1 - a * jnp.sin(th1),
+        x1 + a * jnp.cos(th1) - (x2 - b * jnp.cos(th2)),
+        y1 + a * jnp.sin(th1) - (y2 - b * jnp.sin(th2)),
+        x2 + b * jnp.cos(th2) - x3, y2 + b * jnp.sin(th2) - y3,
+        y3, th3, th1 - p["omega"] * t,
+    ])
+
+
+_PARAMS = {"l1": 0.2, "l2": 0.5, "omega": 2.0}
+
+
+def _guesses(B, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(scale=0.3, size=(B, 9))
+    q[:, 2] += 0.6
+    return q
+
+
+def test_unknown_option_is_not_accepted():
+    assert not _compile._accepted("xla_this_option_does_not_exist", True)
+
+
+def test_kernel_options_and_switch(monkeypatch):
+    monkeypatch.delenv("JAXMB_XLA_DEFAULTS", raising=False)
+    opts = _compile.kernel_options()
+    assert isinstance(opts, dict)
+    for name, value in opts.items():
+        assert (name, value) in _compile._OPTIONS
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
+    assert _compile.kernel_options() == {}
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "0")
+    assert _compile.kernel_options() == opts
+
+
+def test_solve_batch_same_results_with_and_without_options(monkeypatch):
+    q0s = _guesses(300)
+    q0s[7] = np.nan  # one bad guess, flagged alone either way
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
+    ref = jaxmb.solve_batch(_slider_crank, q0s, 0.3, _PARAMS)
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "0")
+    got = jaxmb.solve_batch(_slider_crank, q0s, 0.3, _PARAMS)
+    np.testing.assert_array_equal(np.asarray(got.status), np.asarray(ref.status))
+    np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(ref.iterations))
+    ok = np.asarray(ref.converged)
+    assert ok.sum() >= 290 and not ok[7]
+    # a reduction may be summed in another order: agreement to rounding, not bit for bit
+    np.testing.assert_allclose(np.asarray(got.q)[ok], np.asarray(ref.q)[ok], rtol=0,
+                               atol=1e-13)
+
+
+def test_kernel_jit_under_user_transformations():
+    @_compile.kernel_jit(static_argnames=("scale",))
+    def f(x, scale):
+        return scale * jnp.max(jnp.abs(x), axis=-1)
+
+    x = jnp.asarray(np.arange(12.0).reshape(3, 4) - 5.0)
+    expected = 2.0 * np.max(np.abs(np.asarray(x)), axis=-1)
+    np.testing.assert_allclose(f(x, scale=2.0), expected)
+    np.testing.assert_allclose(f(x, 2.0), expected)
+    # a user's jit with traced and with concrete arguments (a nested jit either way)
+    np.testing.assert_allclose(jax.jit(lambda y: f(y, 2.0))(x), expected)
+    np.testing.assert_allclose(jax.jit(lambda: f(x, 2.0))(), expected)
+    np.testing.assert_allclose(jax.vmap(lambda y: f(y, 2.0))(x), expected)
+    g = jax.grad(lambda y: f(y, 2.0).sum())(x)
+    fd = np.zeros((3, 4))
+    fd[np.arange(3), np.argmax(np.abs(np.asarray(x)), axis=-1)] = 2.0 * np.sign(
+        np.asarray(x)[np.arange(3), np.argmax(np.abs(np.asarray(x)), axis=-1)])
+    np.testing.assert_allclose(g, fd)
+    with pytest.raises(TypeError):
+        f(x)  # a genuine error in the call is raised, not swallowed by the fallback
