@@ -280,24 +280,27 @@ def _pathological(key, prob):
 
 def markdown(results, device):
     peers = [p for p in ALL_PEERS if any(p in r["peers"] for r in results)]
-    best = "jaxmb_all" if "jaxmb_all" in peers else "jaxmb"
+    # ratios of each jaxmb configuration that ran, against the peers the targets name
+    pairs = [(j, p) for j in ("jaxmb", "jaxmb_all") if j in peers
+             for p in ("numpy", "optx", "scipy") if p in peers]
     lines = [f"Device: {device}. Solves per second (converged fraction); compile time apart.",
-             "", "| problem | n | B | " + " | ".join(peers) + f" | {best} / numpy | {best} / "
-             f"optx | {best} / scipy |", "|" + " --- |" * (len(peers) + 6)]
+             "", "| problem | n | B | " + " | ".join(peers) + "".join(
+                 f" | {j} / {p}" for j, p in pairs) + " |",
+             "|" + " --- |" * (3 + len(peers) + len(pairs))]
     for r in results:
         cells = []
         for p in peers:
             row = r["peers"].get(p)
             cells.append("" if row is None else
                          f"{_si(row['solves_per_s'])} ({100 * row['converged']:.1f}%)")
+
         def ratio(a, b, peers=r["peers"]):
             if a not in peers or b not in peers:
                 return ""
             return f"{peers[a]['solves_per_s'] / peers[b]['solves_per_s']:.1f}x"
 
         lines.append(f"| {r['problem']} | {r['n']} | {r['batch']:,} | " + " | ".join(cells)
-                     + f" | {ratio(best, 'numpy')} | {ratio(best, 'optx')} | "
-                       f"{ratio(best, 'scipy')} |")
+                     + "".join(f" | {ratio(j, p)}" for j, p in pairs) + " |")
     strag = [r for r in results if "straggler" in r]
     if strag:
         lines += ["", "One pathological guess (runs to max_iter) in the batch: time with it / "
