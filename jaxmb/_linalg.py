@@ -38,12 +38,29 @@ def _safe_reciprocal(x):
     return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
 
 
-def equilibrate(J):
-    """(J scaled to unit max-norm rows, then columns; the row scales; the column scales)."""
-    row = _safe_reciprocal(jnp.max(jnp.abs(J), axis=1))
-    Jr = J * row[:, None]
-    col = _safe_reciprocal(jnp.max(jnp.abs(Jr), axis=0))
-    return Jr * col[None, :], row, col
+def row_norms(J):
+    """(sum_j |J_ij|, max_j |J_ij|) of every row of J, in one pass over J (a variadic reduce).
+
+    A non-finite entry makes both of its row's values non-finite, so they also tell whether J
+    is finite without another pass.
+    """
+    a = jnp.abs(J)
+    zero = jnp.zeros((), J.dtype)
+    return jax.lax.reduce((a, a), (zero, zero),
+                          lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])), (1,))
+
+
+def equilibrate(J, row_max=None):
+    """(J scaled to unit max-norm rows, then columns; the row scales; the column scales).
+
+    ``row_max`` (max_j |J_ij|, from :func:`row_norms`) saves a pass when the caller has it.
+    """
+    if row_max is None:
+        row_max = jnp.max(jnp.abs(J), axis=1)
+    row = _safe_reciprocal(row_max)
+    # |J_ij| row_i is |J_ij row_i| exactly (row_i >= 0): the same bits as scaling J first
+    col = _safe_reciprocal(jnp.max(jnp.abs(J) * row[:, None], axis=0))
+    return J * row[:, None] * col[None, :], row, col
 
 
 class Factors(NamedTuple):
@@ -86,10 +103,23 @@ def _gauss_solve(A, b):
     return jnp.stack(x), small
 
 
-def factor(J, solver: str) -> Factors:
-    """Prepare J for ``solve``: equilibrate, and factor unless the solver does it per solve."""
+def _prepare(J, row_max, finite):
+    """Equilibrated J; where ``finite`` is False (a lane with a non-finite J) all zeros."""
+    Js, row, col = equilibrate(J, row_max)
+    if finite is not None:
+        Js = jnp.where(finite, Js, 0.0)
+        row = jnp.where(finite, row, 0.0)
+        col = jnp.where(finite, col, 0.0)
+    return Js, row, col
+
+
+def factor(J, solver: str, row_max=None, finite=None) -> Factors:
+    """Prepare J for ``solve``: equilibrate, and factor unless the solver does it per solve.
+
+    ``row_max`` and ``finite`` as for :func:`newton_step`.
+    """
     n = J.shape[0]
-    Js, row, col = equilibrate(J)
+    Js, row, col = _prepare(J, row_max, finite)
     if solver == "gauss":
         return Factors(Js, jnp.zeros((n,), jnp.int32), row, col, jnp.zeros((), bool))
     eps = jnp.finfo(J.dtype).eps
@@ -139,9 +169,14 @@ def _lu_augmented(A, b):
     return back_substitute(U, y), singular  # the caller zeroes a singular lane's step
 
 
-def newton_step(J, r, solver: str):
-    """dq with J dq = -r for one square J, from scratch ("gauss" or "lu"); zero if singular."""
-    Js, row, col = equilibrate(J)
+def newton_step(J, r, solver: str, row_max=None, finite=None):
+    """dq with J dq = -r for one square J, from scratch ("gauss" or "lu"); zero if singular.
+
+    ``row_max``: J's row max-norms, if the caller has them (:func:`row_norms`). ``finite``:
+    whether J is finite; if given, a non-finite J is replaced by zeros here (and reported
+    singular), so the caller need not mask J in a pass of its own.
+    """
+    Js, row, col = _prepare(J, row_max, finite)
     b = -r * row
     if solver == "gauss":
         y, singular = _gauss_solve(Js, b)

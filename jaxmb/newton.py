@@ -55,7 +55,8 @@ _MESSAGES = {
     ),
     Status.NONFINITE: (
         "a NaN or inf appeared in q, C or C_q (q0 outside the domain of C, for instance "
-        "sqrt of a negative number): check q0 and the model's domain."
+        "sqrt of a negative number), or the rows of C_q sum past the largest float: check "
+        "q0, the model's domain and its units."
     ),
 }
 
@@ -183,11 +184,15 @@ def _backtrack(f, q, r, dq):
 
 
 def _jacobian(f, q):
-    """C_q at q (zeroed if not finite), its infinity norm, and whether it was finite."""
+    """C_q at q (as evaluated: not masked), its infinity norm, whether it is finite, and its
+    row max-norms, all from one pass over C_q (an overflowing row sum counts as non-finite)."""
     J = jax.jacfwd(f)(q)
-    finite = jnp.all(jnp.isfinite(J))
-    scale = jnp.max(jnp.sum(jnp.abs(J), axis=1)) if J.size else jnp.zeros((), J.dtype)
-    return jnp.where(finite, J, 0.0), scale, finite
+    if not J.size:
+        zero = jnp.zeros((), J.dtype)
+        return J, zero, jnp.ones((), bool), jnp.zeros(J.shape[:1], J.dtype)
+    row_sum, row_max = _linalg.row_norms(J)
+    finite = jnp.all(jnp.isfinite(row_sum))
+    return J, jnp.max(row_sum), finite, row_max
 
 
 def _residual(f, q):
@@ -197,7 +202,11 @@ def _residual(f, q):
 
 
 def _tolerance(atol, rtol, scale, q):
-    return atol + rtol * scale * jnp.maximum(1.0, _inf_norm(q))
+    """atol + rtol ||C_q||_inf max(1, ||q||_inf); only atol where that overflows to inf (a C_q
+    whose rows sum past the largest float), so an infinite tolerance never passes a residual.
+    A NaN (C_q not finite) stays NaN: nothing passes it."""
+    tol = atol + rtol * scale * jnp.maximum(1.0, _inf_norm(q))
+    return jnp.where(tol == jnp.inf, atol, tol)
 
 
 def _lane_update(f, cfg: _Config, st: _State, r, rnorm, r_finite, tol, dq, singular,
@@ -269,17 +278,20 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
 
     def newton_steps(q, r):
         """Fresh C_q at every lane and the full Newton step from it."""
-        J, scale, j_finite = jacobians(q)
+        J, scale, j_finite, row_max = jacobians(q)
         tol = tolerances(scale, q)
         if cfg.solver == "lstsq":
+            J = jnp.where(j_finite[:, None, None], J, 0.0)
             dq, singular = jax.vmap(_linalg.lstsq_step)(J, _linalg.svd_lanes(J), r, tol)
         else:
-            dq, singular = lanes(lambda J_, r_: _linalg.newton_step(J_, r_, cfg.solver))(J, r)
+            dq, singular = lanes(lambda *a: _linalg.newton_step(a[0], a[1], cfg.solver, *a[2:]))(
+                J, r, row_max, j_finite)
         return dq, singular, scale, j_finite, tol
 
     def refresh(q):
-        J, scale, j_finite = jacobians(q)
-        return lanes(lambda J_: _linalg.factor(J_, cfg.solver))(J), scale, j_finite
+        J, scale, j_finite, row_max = jacobians(q)
+        keep = lanes(lambda *a: _linalg.factor(a[0], cfg.solver, *a[1:]))(J, row_max, j_finite)
+        return keep, scale, j_finite
 
     update_all = jax.vmap(functools.partial(_lane_update, f, cfg))
 

@@ -432,6 +432,55 @@ def test_augmented_lu_step_flags_singular_lanes_only(rng):
     np.testing.assert_allclose(np.asarray(dq[0]), -np.linalg.solve(J[0], r[0]), rtol=1e-12)
 
 
+def test_row_norms_match_numpy_and_mark_nonfinite_rows(rng):
+    from jaxmb import _linalg
+
+    J = rng.normal(size=(4, 6, 5))
+    J[1, 2, 3] = np.nan
+    J[2, 0, 0] = -np.inf
+    J[3, 4] = 1e308  # finite entries whose sum overflows
+    s, mx = jax.jit(jax.vmap(_linalg.row_norms))(J)
+    with np.errstate(over="ignore", invalid="ignore"):
+        np.testing.assert_allclose(np.asarray(s), np.abs(J).sum(axis=2), rtol=1e-15)
+    np.testing.assert_array_equal(np.asarray(mx), np.abs(J).max(axis=2))
+    finite_rows = np.isfinite(np.asarray(s))
+    assert not finite_rows[1, 2] and not finite_rows[2, 0] and not finite_rows[3, 4]
+    assert finite_rows.sum() == 4 * 6 - 3
+
+
+@pytest.mark.parametrize("n", [2, 9])  # the unrolled elimination and the LU
+def test_overflowing_jacobian_norm_is_nonfinite_not_converged(n):
+    """Rows of C_q that sum past the largest float make the relative tolerance infinite: that
+    must not pass a residual of 1e308 as converged."""
+
+    def fn(q, t):
+        return jnp.concatenate([(1e308 * q[0] + 1e308 * q[1] - 1e308)[None], q[1:] - q[:-1]])
+
+    one = jaxmb.solve(fn, jnp.zeros(n))
+    many = jaxmb.solve_batch(fn, np.zeros((3, n)))
+    assert int(one.status) == Status.NONFINITE
+    assert list(np.asarray(many.status)) == [Status.NONFINITE] * 3
+    # with an absolute tolerance only, the same guess is simply not converged yet
+    assert int(jaxmb.solve(fn, jnp.zeros(n), atol=1e-9, rtol=0.0).status) != Status.CONVERGED
+
+
+def test_nonfinite_jacobian_lane_gives_zero_step_and_no_nan_elsewhere(rng):
+    from jaxmb import _linalg
+
+    n = 7
+    J = rng.normal(size=(3, n, n)) + n * np.eye(n)
+    J[1, 2, 5] = np.nan
+    r = rng.normal(size=(3, n))
+    finite = np.isfinite(J).all(axis=(1, 2))
+    _, row_max = jax.vmap(_linalg.row_norms)(J)
+    dq, singular = jax.vmap(lambda a, b, m, f: _linalg.newton_step(a, b, "lu", m, f))(
+        J, r, row_max, finite)
+    assert list(np.asarray(singular)) == [False, True, False]
+    np.testing.assert_array_equal(np.asarray(dq[1]), 0.0)
+    for i in (0, 2):
+        np.testing.assert_allclose(np.asarray(dq[i]), -np.linalg.solve(J[i], r[i]), rtol=1e-12)
+
+
 def test_float32_lu_batch_converges_and_isolates_a_nan_guess(rng):
     m = jaxmb.models.slider_crank()
     q0s = (m.q0 + 0.05 * rng.normal(size=(300, 9))).astype(np.float32)
