@@ -10,8 +10,9 @@ The options:
 - ``xla_cpu_experimental_ynn_fusion_type = ""``: XLA:CPU (jaxlib 0.10) hands reductions such as
   the row sums and maxima of a chunk of Jacobians to YNNPACK fusions. On the small matrices of
   a Newton step those cost more than XLA's own loops: 12 % of a slider-crank pass went to one
-  of them. The empty list turns YNN fusions off; ``benchmarks/newton.py`` measured 6 to 34 %
-  more solves per second on its four problems, with identical statuses and iteration counts.
+  of them. The empty list turns YNN fusions off; on the four problems of ``benchmarks/newton.py``
+  that gave 1 to 34 % more solves per second (three in-process A/B runs), with identical
+  statuses and iteration counts.
 
 Each option is probed once (a tiny compile); a jaxlib that does not know it simply does not get
 it. Set the environment variable ``JAXMB_XLA_DEFAULTS=1`` to compile with XLA's defaults
