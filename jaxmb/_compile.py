@@ -27,7 +27,7 @@ import os
 import jax
 import numpy as np
 
-__all__ = ["kernel_jit", "kernel_options"]
+__all__ = ["is_traced", "kernel_jit", "kernel_options"]
 
 _OPTIONS = (("xla_cpu_experimental_ynn_fusion_type", ""),)
 _ENV = "JAXMB_XLA_DEFAULTS"
@@ -41,6 +41,11 @@ def _accepted(name, value):
     except Exception:  # noqa: BLE001 - an unknown option fails as TypeError or XlaRuntimeError
         return False
     return True
+
+
+def is_traced(*trees) -> bool:
+    """Whether any leaf of the pytrees is a JAX tracer (we are under a transformation)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 def kernel_options() -> dict:
@@ -65,9 +70,7 @@ def kernel_jit(fun=None, *, static_argnames=()):
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        traced = any(isinstance(leaf, jax.core.Tracer)
-                     for leaf in jax.tree_util.tree_leaves((args, kwargs)))
-        options = {} if traced else kernel_options()
+        options = {} if is_traced(args, kwargs) else kernel_options()
         key = tuple(sorted(options.items()))
         jitted = compiled.get(key)
         if jitted is None:

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg
-from ._compile import kernel_jit
+from ._compile import is_traced, kernel_jit
 from .constraints import Constraints, as_constraints
 
 __all__ = ["Status", "Solution", "solve", "solve_batch", "unique_solutions", "default_tolerances"]
@@ -532,8 +532,11 @@ _MAX_CHUNK = 4096
 _DEFAULT_MEMORY = 256 * 2**20
 
 
-_CACHE_TARGET = 16 * 2**20  # working set per chunk: larger chunks pay less per-call overhead,
-# smaller ones stay in cache; 16 MiB was the best of 4-32 MiB on the benchmark problems
+_CACHE_TARGET = 32 * 2**20  # working set per chunk: larger chunks pay less per-call overhead,
+# smaller ones stay in cache. 16 MiB was the best of 4-32 MiB for the kernel before the one-pass
+# row norms; with them the 30-coordinate loop ran 3-10 % faster in 1024-lane chunks (32 MiB)
+# than in 512 in four A/B runs, and the other problems' chunks do not change (4096 lanes for
+# n = 9 is the cap, 64 for n = 90 the floor).
 
 
 def _chunk_size(m, n, itemsize, memory_budget):
@@ -548,17 +551,13 @@ def _chunk_size(m, n, itemsize, memory_budget):
     return int(min(max(c, _SMALL_CHUNK), _MAX_CHUNK))
 
 
-def _is_traced(*trees):
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
-
-
 def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                 max_iter: int = 50, damped: bool = False, jacobian_every: int | None = None,
                 linear_solver: str = "auto", chunk_size: int | None = None,
                 memory_budget: int | None = None, progress=False, devices=None):
     cons = as_constraints(fn_or_cons)
     mesh, out_sharding = _resolve_devices(devices, q0s)
-    if _is_traced(q0s, t, params):
+    if is_traced(q0s, t, params):
         # Inside a user's jit / grad: one traced vmap (runs every guess to the slowest one).
         q0s = _prepare(q0s, batched=True)
         t = _time_array(t, q0s.dtype)
@@ -683,7 +682,7 @@ def _resolve_devices(devices, q0s):
 
     if devices is None:
         sharding = getattr(q0s, "sharding", None)
-        if not isinstance(q0s, jax.Array) or _is_traced(q0s) or sharding is None \
+        if not isinstance(q0s, jax.Array) or is_traced(q0s) or sharding is None \
                 or len(sharding.device_set) < 2:
             return None, None
         if isinstance(sharding, NamedSharding):
