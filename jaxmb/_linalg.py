@@ -104,12 +104,12 @@ def _gauss_solve(A, b):
 
 
 def _prepare(J, row_max, finite):
-    """Equilibrated J; where ``finite`` is False (a lane with a non-finite J) all zeros."""
+    """Equilibrated J; where ``finite`` is False (a lane with a non-finite J) all zeros, so no
+    NaN reaches the factorisation, which then reports the lane singular. The scales need no
+    mask: the step of a singular lane is discarded whatever they hold."""
     Js, row, col = equilibrate(J, row_max)
     if finite is not None:
         Js = jnp.where(finite, Js, 0.0)
-        row = jnp.where(finite, row, 0.0)
-        col = jnp.where(finite, col, 0.0)
     return Js, row, col
 
 
