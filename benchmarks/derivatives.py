@@ -125,9 +125,9 @@ def jax_function(build):
 # the three ways to compute gamma
 
 
-def make_jaxmb(fn):
+def make_jaxmb(fn, **jit_options):
     cons = jaxmb.Constraints(fn)
-    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)))
+    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)), **jit_options)
 
 
 # XLA:CPU's older loop emitters compile gamma's stacked rows into faster code than the default
@@ -136,19 +136,10 @@ LEGACY_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
 
 def legacy_emitters_supported():
-    """Whether this jaxlib accepts LEGACY_EMITTERS as jit compiler options."""
-    try:
-        jax.jit(lambda x: x + 1.0, compiler_options=LEGACY_EMITTERS).lower(1.0).compile()
-    except Exception:  # noqa: BLE001 - an unknown option is reported in several ways
-        return False
-    return True
+    """Whether this jaxlib accepts LEGACY_EMITTERS as jit compiler options (jaxmb's own probe)."""
+    from jaxmb._compile import _accepted
 
-
-def make_jaxmb_legacy(fn):
-    """jaxmb as in make_jaxmb, compiled with XLA:CPU's legacy emitters."""
-    cons = jaxmb.Constraints(fn)
-    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)),
-                   compiler_options=LEGACY_EMITTERS)
+    return all(_accepted(k, v) for k, v in LEGACY_EMITTERS.items())
 
 
 def make_jaxmb_soa(fn):
@@ -235,7 +226,7 @@ def bench_mechanism(name, spec, sizes, args, rng):
     peers = dict(jaxmb=make_jaxmb(fn), jaxmb_soa=make_jaxmb_soa(fn), hessian=make_hessian(fn, n),
                  sympy=sym)
     if args.legacy:
-        peers["jaxmb_legacy"] = make_jaxmb_legacy(fn)
+        peers["jaxmb_legacy"] = make_jaxmb(fn, compiler_options=LEGACY_EMITTERS)
     rows = []
     for b in sizes:
         row = bench_size(peers, b, n, m, jparams, args, rng)

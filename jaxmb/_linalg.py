@@ -80,6 +80,7 @@ def _gauss_solve(A, b):
     idx = jnp.arange(n)
     M = jnp.concatenate([A, b[:, None]], axis=1)
     small = jnp.zeros((), bool)
+    pivots = []
     for k in range(n):
         col = jnp.where(idx >= k, jnp.abs(M[:, k]), -1.0)
         p = jnp.argmax(col)
@@ -91,16 +92,10 @@ def _gauss_solve(A, b):
         piv = row_p[k]
         small = small | ~(jnp.abs(piv) > n * eps)
         piv = jnp.where(jnp.abs(piv) > 0, piv, 1.0)
+        pivots.append(piv)  # row k is final from here on: piv is U[k, k], made nonzero
         factor = jnp.where(idx > k, M[:, k] / piv, 0.0)
         M = M - factor[:, None] * row_p[None, :]
-    x = [None] * n
-    for k in reversed(range(n)):
-        s = M[k, n]
-        for j in range(k + 1, n):
-            s = s - M[k, j] * x[j]
-        piv = M[k, k]
-        x[k] = s / jnp.where(jnp.abs(piv) > 0, piv, 1.0)
-    return jnp.stack(x), small
+    return back_substitute(M[:, :n], M[:, n], diag=pivots), small
 
 
 def _prepare(J, row_max, finite):
@@ -122,21 +117,29 @@ def factor(J, solver: str, row_max=None, finite=None) -> Factors:
     Js, row, col = _prepare(J, row_max, finite)
     if solver == "gauss":
         return Factors(Js, jnp.zeros((n,), jnp.int32), row, col, jnp.zeros((), bool))
-    eps = jnp.finfo(J.dtype).eps
     lu, piv = jax.scipy.linalg.lu_factor(Js)
-    singular = ~(jnp.min(jnp.abs(jnp.diagonal(lu))) > n * eps)
-    # Keep later solves well defined so no inf/NaN appears in this or any other lane.
-    lu = jnp.where(singular, jnp.eye(n, dtype=J.dtype), lu)
+    lu, singular = _guard_singular(lu)
     return Factors(lu, piv.astype(jnp.int32), row, col, singular)
+
+
+def _guard_singular(U):
+    """(U, singular) for packed LU factors U: singular when a pivot of U (equilibrated) is at
+    most n * eps, and then U replaced by the identity, so that solving with it puts no inf or
+    NaN in this lane or any other (the caller discards the step of a singular lane)."""
+    n = U.shape[0]
+    eps = jnp.finfo(U.dtype).eps
+    singular = ~(jnp.min(jnp.abs(jnp.diagonal(U))) > n * eps)
+    return jnp.where(singular, jnp.eye(*U.shape, dtype=U.dtype), U), singular
 
 
 _UNROLL_MAX_N = 16  # back substitution unrolled up to here, a fori_loop above (compile time)
 
 
-def back_substitute(U, y):
+def back_substitute(U, y, diag=None):
     """x with triu(U) x = y, for one upper-triangular (n, n) U with a nonzero diagonal.
 
     Entries of U below the diagonal are ignored (they may hold L, as LAPACK packs it).
+    ``diag`` (a sequence of n scalars, n <= _UNROLL_MAX_N) replaces U's diagonal when given.
     """
     n = y.shape[0]
     if n <= _UNROLL_MAX_N:
@@ -145,8 +148,10 @@ def back_substitute(U, y):
             s = y[k]
             for j in range(k + 1, n):
                 s = s - U[k, j] * x[j]
-            x[k] = s / U[k, k]
+            x[k] = s / (U[k, k] if diag is None else diag[k])
         return jnp.stack(x) if n else y
+    if diag is not None:
+        raise ValueError(f"back_substitute: diag is for n <= {_UNROLL_MAX_N}, got n = {n}")
 
     def body(i, x):
         k = n - 1 - i
@@ -159,14 +164,11 @@ def back_substitute(U, y):
 def _lu_augmented(A, b):
     """Solve square A x = b by one LU of [A | b] and back substitution: (x, singular)."""
     n = A.shape[0]
-    eps = jnp.finfo(A.dtype).eps
     # For the n x (n + 1) matrix, getrf pivots on the first n columns only and carries b
     # along: the last column of the packed factors is L^-1 P b.
     lu = jax.lax.linalg.lu(jnp.concatenate([A, b[:, None]], axis=1))[0]
-    U, y = lu[:, :n], lu[:, n]
-    singular = ~(jnp.min(jnp.abs(jnp.diagonal(U))) > n * eps)
-    U = jnp.where(singular, jnp.eye(n, dtype=A.dtype), U)  # no inf/NaN in any lane
-    return back_substitute(U, y), singular  # the caller zeroes a singular lane's step
+    U, singular = _guard_singular(lu[:, :n])
+    return back_substitute(U, lu[:, n]), singular  # the caller zeroes a singular lane's step
 
 
 def newton_step(J, r, solver: str, row_max=None, finite=None):

@@ -284,13 +284,14 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
             J = jnp.where(j_finite[:, None, None], J, 0.0)
             dq, singular = jax.vmap(_linalg.lstsq_step)(J, _linalg.svd_lanes(J), r, tol)
         else:
-            dq, singular = lanes(lambda *a: _linalg.newton_step(a[0], a[1], cfg.solver, *a[2:]))(
-                J, r, row_max, j_finite)
+            dq, singular = lanes(lambda J_, r_, m_, f_: _linalg.newton_step(
+                J_, r_, cfg.solver, m_, f_))(J, r, row_max, j_finite)
         return dq, singular, scale, j_finite, tol
 
     def refresh(q):
         J, scale, j_finite, row_max = jacobians(q)
-        keep = lanes(lambda *a: _linalg.factor(a[0], cfg.solver, *a[1:]))(J, row_max, j_finite)
+        keep = lanes(lambda J_, m_, f_: _linalg.factor(J_, cfg.solver, m_, f_))(
+            J, row_max, j_finite)
         return keep, scale, j_finite
 
     update_all = jax.vmap(functools.partial(_lane_update, f, cfg))

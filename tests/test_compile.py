@@ -10,26 +10,11 @@ import jaxmb
 from jaxmb import _compile
 
 
-def _slider_crank(q, t, p):
-    x1, y1, th1, x2, y2, th2, x3, y3, th3 = (q[i] for i in range(9))
-    a, b = p["l1"] / 2, p["l2"] / 2
-    return jnp.stack([
-        x1 - a * jnp.cos(th1), y1 - a * jnp.sin(th1),
-        x1 + a * jnp.cos(th1) - (x2 - b * jnp.cos(th2)),
-        y1 + a * jnp.sin(th1) - (y2 - b * jnp.sin(th2)),
-        x2 + b * jnp.cos(th2) - x3, y2 + b * jnp.sin(th2) - y3,
-        y3, th3, th1 - p["omega"] * t,
-    ])
-
-
-_PARAMS = {"l1": 0.2, "l2": 0.5, "omega": 2.0}
-
-
-def _guesses(B, seed=0):
+def _slider_crank_batch(B, seed=0):
+    """The library's slider-crank model and B guesses scattered about its assembled q0."""
+    m = jaxmb.models.slider_crank()
     rng = np.random.default_rng(seed)
-    q = rng.normal(scale=0.3, size=(B, 9))
-    q[:, 2] += 0.6
-    return q
+    return m, np.asarray(m.q0) + 0.05 * rng.normal(size=(B, len(m.q0)))
 
 
 def test_unknown_option_is_not_accepted():
@@ -49,12 +34,12 @@ def test_kernel_options_and_switch(monkeypatch):
 
 
 def test_solve_batch_same_results_with_and_without_options(monkeypatch):
-    q0s = _guesses(300)
+    m, q0s = _slider_crank_batch(300)
     q0s[7] = np.nan  # one bad guess, flagged alone either way
     monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
-    ref = jaxmb.solve_batch(_slider_crank, q0s, 0.3, _PARAMS)
+    ref = jaxmb.solve_batch(m.constraints, q0s, 0.3, m.params)
     monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "0")
-    got = jaxmb.solve_batch(_slider_crank, q0s, 0.3, _PARAMS)
+    got = jaxmb.solve_batch(m.constraints, q0s, 0.3, m.params)
     np.testing.assert_array_equal(np.asarray(got.status), np.asarray(ref.status))
     np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(ref.iterations))
     ok = np.asarray(ref.converged)
