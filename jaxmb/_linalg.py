@@ -11,6 +11,10 @@ Three ways to solve J dq = -r, chosen by shape (see ``choose_solver``):
            reuse them for several right-hand sides.
 ``lstsq``  SVD pseudo-inverse for non-square systems: least squares (m > n) or minimum norm
            (m < n).
+``band``   LU with partial pivoting of a square system whose C_q is banded once its rows and
+           columns are permuted (:func:`band_structure`, from the sparsity pattern): a chain of
+           bodies joined one to the next. O(n kl (kl + ku)) work per matrix instead of O(n^3),
+           written for a whole chunk at once (:func:`band_newton_steps`), not for one lane.
 
 Square systems are first scaled so that every row and then every column has unit max-norm;
 the singularity test is then a plain pivot threshold ``n * eps`` that does not depend on the
@@ -23,6 +27,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 GAUSS_MAX_N = 4
 
@@ -38,16 +43,22 @@ def _safe_reciprocal(x):
     return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
 
 
-def row_norms(J):
+def row_norms(J, outside=None):
     """(sum_j |J_ij|, max_j |J_ij|) of every row of J, in one pass over J (a variadic reduce).
 
     A non-finite entry makes both of its row's values non-finite, so they also tell whether J
-    is finite without another pass.
+    is finite without another pass. With ``outside`` (a static boolean mask of J's shape), a
+    third array, max_j |J_ij| over the entries where the mask is True, comes from the same pass.
     """
     a = jnp.abs(J)
     zero = jnp.zeros((), J.dtype)
-    return jax.lax.reduce((a, a), (zero, zero),
-                          lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])), (1,))
+    if outside is None:
+        return jax.lax.reduce((a, a), (zero, zero),
+                              lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])), (1,))
+    out = jnp.where(outside, a, 0.0)
+    return jax.lax.reduce((a, a, out), (zero, zero, zero),
+                          lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1]),
+                                        jnp.maximum(x[2], y[2])), (1,))
 
 
 def equilibrate(J, row_max=None):
@@ -239,3 +250,215 @@ def lstsq_step(J, usv, r, tol):
     lin_res = jnp.max(jnp.abs(jnp.sum(J * dq[None, :], axis=1) + r))
     singular = rank_deficient & ~(lin_res <= tol)
     return jnp.where(singular, jnp.zeros_like(dq), dq), singular
+
+
+# --------------------------------------------------------------------------------------------
+# banded LU: square C_q whose nonzeros lie in a narrow band once rows and columns are permuted
+
+
+class Band(NamedTuple):
+    """Band structure of a square C_q (static, hashable: part of the kernel's jit key).
+
+    After reordering its rows to ``rows`` and its columns to ``cols`` (tuples of original
+    indices), every structural nonzero of C_q lies at most ``kl`` below and ``ku`` above the
+    diagonal.
+    """
+
+    rows: tuple
+    cols: tuple
+    kl: int
+    ku: int
+
+    @property
+    def n(self) -> int:
+        return len(self.cols)
+
+    @property
+    def width(self) -> int:
+        """Columns of a row of the band, and of U (partial pivoting widens U's band to kl + ku)."""
+        return self.kl + self.ku + 1
+
+    def inside(self):
+        """(n, n) bool numpy array, in the original row and column order: True inside the band."""
+        n = self.n
+        rank_r = np.empty(n, int)
+        rank_r[list(self.rows)] = np.arange(n)
+        rank_c = np.empty(n, int)
+        rank_c[list(self.cols)] = np.arange(n)
+        d = rank_c[None, :] - rank_r[:, None]
+        return (d >= -self.kl) & (d <= self.ku)
+
+
+BAND_MIN_N = 16  # below this LAPACK's dense LU is as fast (0.7 us for n = 9)
+
+
+def _reverse_cuthill_mckee(adj):
+    """Reverse Cuthill-McKee order of a symmetric boolean adjacency matrix (every component
+    from a lowest-degree node, neighbours by increasing degree): keeps neighbours close."""
+    n = adj.shape[0]
+    degree = adj.sum(axis=1)
+    seen = np.zeros(n, bool)
+    order = []
+    for start in np.argsort(degree, kind="stable"):
+        if seen[start]:
+            continue
+        seen[start] = True
+        queue = [int(start)]
+        head = 0
+        while head < len(queue):
+            v = queue[head]
+            head += 1
+            nbrs = np.flatnonzero(adj[v] & ~seen)
+            nbrs = nbrs[np.argsort(degree[nbrs], kind="stable")]
+            seen[nbrs] = True
+            queue.extend(int(u) for u in nbrs)
+        order.extend(queue)
+    return np.array(order[::-1], int)
+
+
+def band_structure(pattern) -> Band | None:
+    """A row and column order that makes a square sparsity ``pattern`` banded, or None.
+
+    Columns are tried in their given order (models usually number coordinates body by body
+    along the chain) and in reverse Cuthill-McKee order of the graph that links two columns
+    sharing a row; rows are then sorted by their first and last nonzero column. The order with
+    the cheaper band, (kl + 1) (kl + ku + 1), wins. None for a non-square pattern or one with
+    an empty row or column (structurally singular: the dense LU reports that).
+    """
+    P = np.asarray(pattern, bool)
+    if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
+        return None
+    if not (P.any(axis=0).all() and P.any(axis=1).all()):
+        return None
+    n = P.shape[0]
+    best = None
+    for cols in (np.arange(n), _reverse_cuthill_mckee((P.T.astype(int) @ P.astype(int)) > 0)):
+        Q = P[:, cols]
+        first = Q.argmax(axis=1)
+        last = n - 1 - Q[:, ::-1].argmax(axis=1)
+        rows = np.lexsort((last, first))
+        i, j = np.nonzero(Q[rows])
+        kl, ku = max(int((i - j).max()), 0), max(int((j - i).max()), 0)
+        band = Band(tuple(int(r) for r in rows), tuple(int(c) for c in cols), kl, ku)
+        if best is None or band_cost(band) < band_cost(best):
+            best = band
+    return best
+
+
+def band_cost(band: Band) -> int:
+    """Entries one elimination step touches: (kl + 1) rows of width kl + ku + 1."""
+    return (band.kl + 1) * band.width
+
+
+def band_pays(band: Band | None) -> bool:
+    """Whether the banded LU beats LAPACK's dense one, as measured on the CPU: a band step
+    costs about 2.5 ns per entry and lane (chunks of 64 to 4096 lanes), so for n = 30 to 90 it
+    wins while (kl + 1)(kl + ku + 1) stays below about 3 n; 2 n leaves a margin."""
+    return band is not None and band.n >= BAND_MIN_N and band_cost(band) <= 2 * band.n
+
+
+def _band_layout(band: Band):
+    """Static gather indices that lay a permuted (n, n) matrix out as n + kl band rows.
+
+    Band row s is permuted row s from permuted column max(s - kl, 0) on, ``width`` entries:
+    rows 0..kl-1 start the elimination's window, row kl + k joins it at step k. Returns the
+    flat indices into the original (n, n) matrix, the mask of real entries, the original row
+    of each band row (0 for padding) with its mask, and, for every permuted column, the flat
+    positions in the band that hold it (padded with one past the end).
+    """
+    n, kl, w = band.n, band.kl, band.width
+    rows, cols = np.asarray(band.rows), np.asarray(band.cols)
+    s = np.arange(n + kl)
+    pr = np.broadcast_to(s[:, None], (n + kl, w))
+    pc = np.maximum(s - kl, 0)[:, None] + np.arange(w)[None, :]
+    valid = (pr < n) & (pc < n)
+    flat = np.where(valid, rows[np.minimum(pr, n - 1)] * n + cols[np.minimum(pc, n - 1)], 0)
+    row_valid = s < n
+    row_of = np.where(row_valid, rows[np.minimum(s, n - 1)], 0)
+    where_col = [np.flatnonzero((pc == j) & valid) for j in range(n)]
+    depth = max(len(p) for p in where_col)
+    col_pos = np.full((n, depth), (n + kl) * w)
+    for j, p in enumerate(where_col):
+        col_pos[j, :len(p)] = p
+    return flat, valid, row_of, row_valid, col_pos, np.minimum(pc, n - 1)
+
+
+def _band_eliminate(window, rows, rhs_window, rhs):
+    """Forward elimination with partial pivoting over the band, batch-last.
+
+    ``window`` (kl, w, B) and ``rhs_window`` (kl, B) are the first kl band rows, ``rows``
+    (n, w, B) and ``rhs`` (n, B) the rows that join one per step. Returns U's rows (n, w, B),
+    entry c of row k at column k + c, and L^-1 P b (n, B).
+    """
+    kl = window.shape[0]
+    slot = jnp.arange(kl + 1)[:, None]
+
+    def step(carry, incoming):
+        W, Wb = carry
+        row, b = incoming
+        full = jnp.concatenate([W, row[None]], axis=0)  # the kl + 1 candidates for pivot k
+        full_b = jnp.concatenate([Wb, b[None]], axis=0)
+        pick = slot == jnp.argmax(jnp.abs(full[:, 0]), axis=0)[None]  # (kl + 1, B) one-hot
+        prow = jnp.sum(jnp.where(pick[:, None], full, 0.0), axis=0)
+        pb = jnp.sum(jnp.where(pick, full_b, 0.0), axis=0)
+        # the pivot row leaves; the row in slot 0 takes its place
+        rest = jnp.where(pick[1:, None], full[:1], full[1:])
+        rest_b = jnp.where(pick[1:], full_b[:1], full_b[1:])
+        piv = prow[0]
+        mult = rest[:, 0] / jnp.where(piv != 0, piv, 1.0)
+        rest = rest - mult[:, None] * prow[None]
+        rest_b = rest_b - mult * pb
+        # column k is eliminated: shift the window one column left
+        W = jnp.concatenate([rest[:, 1:], jnp.zeros_like(rest[:, :1])], axis=1)
+        return (W, rest_b), (prow, pb)
+
+    _, (U, y) = jax.lax.scan(step, (window, rhs_window), (rows, rhs))
+    return U, y
+
+
+def _band_back_substitute(U, y):
+    """x with U x = y for U's band rows (n, w, B) from :func:`_band_eliminate`; batch-last.
+    Zero pivots are replaced by 1 (such a lane is singular and its step discarded)."""
+    w = U.shape[1]
+
+    def step(after, inputs):
+        u, yk = inputs  # after: x_{k+1} .. x_{k+w-1}
+        xk = (yk - jnp.sum(u[1:] * after, axis=0)) / jnp.where(u[0] != 0, u[0], 1.0)
+        return jnp.concatenate([xk[None], after[:-1]], axis=0), xk
+
+    after = jnp.zeros((w - 1,) + y.shape[1:], y.dtype)
+    return jax.lax.scan(step, after, (U, y), reverse=True)[1]
+
+
+def band_newton_steps(J, r, band: Band, row_max=None, finite=None):
+    """Newton steps dq with J dq = -r for a chunk: J (B, n, n), r (B, n); zero if singular.
+
+    The same contract as :func:`newton_step` (equilibration, pivot test ``n * eps``, a
+    non-finite lane zeroed), but for a J whose nonzeros all lie in ``band``: entries outside
+    it are ignored, so the caller must check that they are zero. Only the band is read from
+    J; the elimination runs batch-last, each step one vector operation over the lanes.
+    """
+    B, n, _ = J.shape
+    if row_max is None:
+        row_max = jnp.max(jnp.abs(J), axis=2)
+    kl = band.kl
+    flat, valid, row_of, row_valid, col_pos, pc = _band_layout(band)
+    G = jnp.where(valid, J.reshape(B, n * n)[:, flat], 0.0)  # (B, n + kl, w)
+    row_scale = jnp.where(row_valid, _safe_reciprocal(row_max)[:, row_of], 0.0)
+    G = G * row_scale[:, :, None]
+    # column max-norms of the row-scaled band (the whole column when J is inside the band)
+    padded = jnp.concatenate([jnp.abs(G).reshape(B, -1), jnp.zeros((B, 1), G.dtype)], axis=1)
+    col_scale = _safe_reciprocal(jnp.max(padded[:, col_pos], axis=2))  # (B, n), permuted order
+    G = G * col_scale[:, pc]
+    if finite is not None:
+        G = jnp.where(finite[:, None, None], G, 0.0)
+    b = -r[:, row_of] * row_scale
+    G, b = jnp.moveaxis(G, 0, -1), jnp.moveaxis(b, 0, -1)  # batch-last
+    U, y = _band_eliminate(G[:kl], G[kl:], b[:kl], b[kl:])
+    eps = jnp.finfo(J.dtype).eps
+    singular = ~(jnp.min(jnp.abs(U[:, 0]), axis=0) > n * eps)
+    x = jnp.moveaxis(_band_back_substitute(U, y), 0, -1) * col_scale  # (B, n), permuted order
+    inverse = np.empty(n, int)
+    inverse[list(band.cols)] = np.arange(n)
+    dq = x[:, inverse]
+    return jnp.where(singular[:, None], jnp.zeros_like(dq), dq), singular

@@ -125,9 +125,10 @@ class _Config(NamedTuple):
 
     max_iter: int
     damped: bool
-    solver: str  # "gauss" | "lu" | "lstsq", see jaxmb._linalg
+    solver: str  # "gauss" | "lu" | "band" | "lstsq", see jaxmb._linalg
     jacobian_every: int  # 1: Newton; k > 1: reuse C_q and its factors for k steps
     per_matrix: bool = False  # one LAPACK call per lane (see _linalg.svd_lanes): sharded CPU runs
+    band: Any = None  # _linalg.Band of C_q for solver "band"
 
 
 class _State(NamedTuple):
@@ -183,16 +184,19 @@ def _backtrack(f, q, r, dq):
     return q + alpha * dq
 
 
-def _jacobian(f, q):
-    """C_q at q (as evaluated: not masked), its infinity norm, whether it is finite, and its
-    row max-norms, all from one pass over C_q (an overflowing row sum counts as non-finite)."""
+def _jacobian(f, q, outside=None):
+    """C_q at q (as evaluated: not masked), its infinity norm, whether it is finite, its row
+    max-norms and whether it is zero wherever ``outside`` (a static (m, n) mask, or None) is
+    True, all from one pass over C_q (an overflowing row sum counts as non-finite)."""
     J = jax.jacfwd(f)(q)
     if not J.size:
         zero = jnp.zeros((), J.dtype)
-        return J, zero, jnp.ones((), bool), jnp.zeros(J.shape[:1], J.dtype)
-    row_sum, row_max = _linalg.row_norms(J)
-    finite = jnp.all(jnp.isfinite(row_sum))
-    return J, jnp.max(row_sum), finite, row_max
+        return J, zero, jnp.ones((), bool), jnp.zeros(J.shape[:1], J.dtype), jnp.ones((), bool)
+    norms = _linalg.row_norms(J, outside)
+    finite = jnp.all(jnp.isfinite(norms[0]))
+    # a non-finite lane counts as inside: its step is discarded whatever the solver does
+    inside = jnp.ones((), bool) if outside is None else jnp.all(norms[2] == 0) | ~finite
+    return J, jnp.max(norms[0]), finite, norms[1], inside
 
 
 def _residual(f, q):
@@ -263,33 +267,47 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
     """
 
     def f(q):
-        return cons._call(q, t, params)
+        # the guesses' dtype sets the precision: float64 params must not promote a float32 C
+        return cons._call(q, t, params).astype(q.dtype)
 
     B = state.q.shape[0]
     # Under shard_map on the CPU, a batched LAPACK call spreads its matrices over the thread
     # pool shared by all host devices, and the devices' calls can starve each other into a
     # deadlock (jax 0.10.2); one matrix per call (lax.map) never enters the pool.
-    per_matrix = cfg.per_matrix and cfg.solver == "lu"  # "gauss" makes no LAPACK call
+    per_matrix = cfg.per_matrix and cfg.solver in ("lu", "band")  # "gauss" calls no LAPACK
     lanes = (lambda fn: (lambda *a: jax.lax.map(lambda x: fn(*x), a))) if per_matrix \
         else jax.vmap
-    jacobians = jax.vmap(lambda q: _jacobian(f, q))
+    outside = None if cfg.band is None else ~cfg.band.inside()
+    jacobians = jax.vmap(lambda q: _jacobian(f, q, outside))
     tolerances = jax.vmap(lambda s, q: _tolerance(atol, rtol, s, q))
     chord = cfg.jacobian_every > 1
 
+    def dense_steps(J, r, row_max, j_finite):
+        solver = "lu" if cfg.solver == "band" else cfg.solver
+        return lanes(lambda J_, r_, m_, f_: _linalg.newton_step(J_, r_, solver, m_, f_))(
+            J, r, row_max, j_finite)
+
+    def band_steps(J, r, row_max, j_finite):
+        return _linalg.band_newton_steps(J, r, cfg.band, row_max, j_finite)
+
     def newton_steps(q, r):
         """Fresh C_q at every lane and the full Newton step from it."""
-        J, scale, j_finite, row_max = jacobians(q)
+        J, scale, j_finite, row_max, inside = jacobians(q)
         tol = tolerances(scale, q)
         if cfg.solver == "lstsq":
             J = jnp.where(j_finite[:, None, None], J, 0.0)
             dq, singular = jax.vmap(_linalg.lstsq_step)(J, _linalg.svd_lanes(J), r, tol)
+        elif cfg.solver == "band":
+            # the band came from C_q's sparsity at a few points; should a lane's C_q leave it
+            # (a branch in C that the samples missed), this pass takes dense LU steps instead
+            dq, singular = jax.lax.cond(jnp.all(inside), band_steps, dense_steps,
+                                        J, r, row_max, j_finite)
         else:
-            dq, singular = lanes(lambda J_, r_, m_, f_: _linalg.newton_step(
-                J_, r_, cfg.solver, m_, f_))(J, r, row_max, j_finite)
+            dq, singular = dense_steps(J, r, row_max, j_finite)
         return dq, singular, scale, j_finite, tol
 
     def refresh(q):
-        J, scale, j_finite, row_max = jacobians(q)
+        J, scale, j_finite, row_max, _ = jacobians(q)
         keep = lanes(lambda J_, m_, f_: _linalg.factor(J_, cfg.solver, m_, f_))(
             J, row_max, j_finite)
         return keep, scale, j_finite
@@ -368,7 +386,7 @@ def _implicit_jvp(cons, primals, tangents):
     J = jax.jacfwd(lambda q: cons._call(q, t, params))(q_star)
     m, n = J.shape
     dq = jnp.linalg.solve(J, -rhs) if m == n else -(jnp.linalg.pinv(J) @ rhs)
-    return q_star, dq
+    return q_star, dq.astype(q_star.dtype)  # float64 params must not promote a float32 q
 
 
 def _solve_one(cons: Constraints, cfg: _Config, q0, t, params, atol, rtol):
@@ -462,7 +480,7 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
     m = _num_constraints(cons, q, t, params) if m is None else m
     if linear_solver == "auto":
         solver = _linalg.choose_solver(m, n)
-    elif linear_solver in ("gauss", "lu"):
+    elif linear_solver in ("gauss", "lu", "band"):
         if m != n:
             raise ValueError(f"linear_solver={linear_solver!r} needs a square system, got m={m} "
                              f"equations for n={n} coordinates: use 'auto' or 'lstsq'")
@@ -470,8 +488,8 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
     elif linear_solver == "lstsq":
         solver = "lstsq"
     else:
-        raise ValueError(f"linear_solver must be 'auto', 'gauss', 'lu' or 'lstsq', got "
-                         f"{linear_solver!r}")
+        raise ValueError(f"linear_solver must be 'auto', 'gauss', 'lu', 'band' or 'lstsq', "
+                         f"got {linear_solver!r}")
     if jacobian_every is None:
         jacobian_every = 1
     if (not isinstance(jacobian_every, (int, np.integer)) or isinstance(jacobian_every, bool)
@@ -479,7 +497,48 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
         raise ValueError(f"jacobian_every must be an int >= 1, got {jacobian_every!r}")
     if solver == "lstsq" and jacobian_every != 1:
         raise ValueError("jacobian_every > 1 (chord steps) needs a square system")
+    if solver == "band" and jacobian_every != 1:
+        raise ValueError("linear_solver='band' takes full Newton steps only: chord steps "
+                         "(jacobian_every > 1) keep dense LU factors; use 'lu' or 'auto'")
     return _Config(max_iter, bool(damped), solver, int(jacobian_every))
+
+
+@kernel_jit(static_argnames=("cons",))
+def _jacobians_jit(cons, qs, t, params):
+    return jax.vmap(jax.jacfwd(lambda q: cons._call(q, t, params)))(qs)
+
+
+_PATTERN_SAMPLES = 4
+
+
+def _sparsity(cons, q0s, t, params):
+    """C_q's sparsity pattern, (m, n) bool, from up to four finite guesses of ``q0s`` (host
+    array), each also nudged by a random relative 1e-3 so that no entry is zero by accident of
+    the guess (a cos at exactly pi / 2); a non-finite entry counts as nonzero. None when no
+    guess is finite."""
+    finite = np.flatnonzero(np.all(np.isfinite(q0s), axis=1))
+    if not finite.size:
+        return None
+    picks = q0s[finite[np.linspace(0, finite.size - 1, _PATTERN_SAMPLES).astype(int)]]
+    rng = np.random.default_rng(0)
+    nudged = picks + 1e-3 * (1.0 + np.abs(picks)) * rng.standard_normal(picks.shape)
+    J = np.asarray(_jacobians_jit(cons, jnp.asarray(np.concatenate([picks, nudged]),
+                                                    q0s.dtype), t, params))
+    return np.any((J != 0) | ~np.isfinite(J), axis=0)
+
+
+def _with_band(cons, cfg: _Config, q0s, t, params, linear_solver):
+    """``cfg`` with the banded LU when C_q has a band that pays (``"auto"``) or any band
+    (``"band"``); otherwise the dense LU. ``q0s`` are the guesses, a host array."""
+    if cfg.solver not in ("lu", "band") or cfg.jacobian_every != 1 or linear_solver == "lu":
+        return cfg
+    if linear_solver == "auto" and q0s.shape[-1] < _linalg.BAND_MIN_N:
+        return cfg
+    pattern = _sparsity(cons, q0s, t, params)
+    band = None if pattern is None else _linalg.band_structure(pattern)
+    if band is None or (linear_solver == "auto" and not _linalg.band_pays(band)):
+        return cfg._replace(solver="lu")
+    return cfg._replace(solver="band", band=band)
 
 
 _OPTIONS_DOC = """
@@ -494,7 +553,14 @@ _OPTIONS_DOC = """
         evaluation of C and two triangular solves; convergence slows from quadratic, so this
         pays off only when factorising is dear (large n). Square systems only.
       linear_solver: "auto" (default: unrolled elimination for square n <= 4, LU above, SVD
-        least squares for non-square systems), or one of "gauss", "lu", "lstsq"."""
+        least squares for non-square systems; :func:`solve_batch` takes banded LU steps for
+        square n >= 16 when C_q is banded after reordering its rows and columns, as chains of
+        bodies are), or one of "gauss", "lu" (dense LU), "band", "lstsq". "band" reads the
+        sparsity of C_q at a few guesses and finds a row and column order that makes it
+        banded; a pass where some guess's C_q has a nonzero outside that band takes dense LU
+        steps instead, so the result never rests on the sampled pattern. With traced
+        arguments (inside a user's jit, vmap or grad) there is no pattern to read, and
+        "band" takes dense LU steps. Full Newton steps only (``jacobian_every=1``)."""
 
 
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,
@@ -504,6 +570,10 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter:
     t = _time_array(t, q0.dtype)
     atol, rtol = _check_tolerances(atol, rtol)
     cfg = _config(cons, q0, t, params, max_iter, damped, jacobian_every, linear_solver)
+    if cfg.solver == "band":
+        # the band is read from C_q's sparsity at q0, which needs concrete values
+        cfg = cfg._replace(solver="lu") if is_traced(q0, t, params) else \
+            _with_band(cons, cfg, np.asarray(q0)[None], t, params, linear_solver)
     return _solve_jit(cons, cfg, q0, t, params, atol, rtol)
 
 
@@ -565,6 +635,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
         atol, rtol = _check_tolerances(atol, rtol)
         cfg = _config(cons, q0s[0], t, params, max_iter, damped, jacobian_every,
                       linear_solver)
+        cfg = cfg._replace(solver="lu") if cfg.solver == "band" else cfg  # no pattern to read
         return _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol)
 
     q0s = np.asarray(q0s)
@@ -582,6 +653,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     m = _num_constraints(cons, jnp.zeros(n, dtype), t, params)
     cfg = _config(cons, jnp.zeros(n, dtype), t, params, max_iter, damped, jacobian_every,
                   linear_solver, m=m)
+    cfg = _with_band(cons, cfg, q0s, t, params, linear_solver)
     if chunk_size is None:
         chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY)
     elif not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:

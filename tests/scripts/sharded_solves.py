@@ -85,6 +85,11 @@ cases = {
         lambda B: jaxmb.models.slider_crank().q0 + 0.05 * rng.normal(size=(B, 9)),
         {"jacobian_every": 2},
     ),
+    "closed_chain_band": (  # n = 18: banded LU steps
+        jaxmb.models.closed_chain(6),
+        lambda B: jaxmb.models.closed_chain(6).q0 + 0.05 * rng.normal(size=(B, 18)),
+        {},
+    ),
     "four_bar_redundant": (
         jaxmb.models.four_bar(redundant=True),
         lambda B: jaxmb.models.four_bar().q0 + 0.1 * rng.normal(size=(B, 9)),
