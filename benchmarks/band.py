@@ -3,7 +3,9 @@
 Both take the same Jacobians (C_q of ``jaxmb.models.closed_chain`` at noisy guesses, float64)
 and the same row norms, and return the same steps to rounding; the dense one is LAPACK's getrf
 of the augmented matrix and a back substitution, vmapped over the chunk (what ``solve_batch``
-does with ``linear_solver="lu"``), the banded one ``jaxmb._linalg.band_newton_steps``. Each
+does with ``linear_solver="lu"``), the banded one ``jaxmb._linalg.band_newton_steps`` on the
+band read out of the same J (in ``solve_batch`` the band comes from w + 1 jvps instead, which
+this leaves out: it times the linear algebra only). Each
 timing is the best of --repeats calls with block_until_ready, after a first call that compiles.
 
   python benchmarks/band.py                       # loops of 10 and 30 links, chunks 64 .. 4096
@@ -58,8 +60,8 @@ def main(argv=None):
                                       != 0)
         dense = kernel_jit()(jax.vmap(
             lambda J, r, m, ok: _linalg.newton_step(J, r, "lu", m, ok)))
-        banded = kernel_jit()(
-            lambda J, r, m, ok, band=band: _linalg.band_newton_steps(J, r, band, m, ok))
+        banded = kernel_jit()(lambda J, r, m, ok, band=band: _linalg.band_newton_steps(
+            _linalg.band_rows(J, band), r, band, None, ok))
         for B in args.chunks:
             rng = np.random.default_rng(0)
             q = jnp.asarray(model.q0 + 0.1 * rng.standard_normal((B, n)))

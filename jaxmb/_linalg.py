@@ -14,7 +14,9 @@ Three ways to solve J dq = -r, chosen by shape (see ``choose_solver``):
 ``band``   LU with partial pivoting of a square system whose C_q is banded once its rows and
            columns are permuted (:func:`band_structure`, from the sparsity pattern): a chain of
            bodies joined one to the next. O(n kl (kl + ku)) work per matrix instead of O(n^3),
-           written for a whole chunk at once (:func:`band_newton_steps`), not for one lane.
+           written for a whole chunk at once (:func:`band_newton_steps`), not for one lane,
+           on the band rows of C_q, which the kernel gets from w + 1 jvps (:func:`band_seeds`)
+           and checks (:func:`band_check`).
 
 Square systems are first scaled so that every row and then every column has unit max-norm;
 the singularity test is then a plain pivot threshold ``n * eps`` that does not depend on the
@@ -43,22 +45,16 @@ def _safe_reciprocal(x):
     return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
 
 
-def row_norms(J, outside=None):
+def row_norms(J):
     """(sum_j |J_ij|, max_j |J_ij|) of every row of J, in one pass over J (a variadic reduce).
 
     A non-finite entry makes both of its row's values non-finite, so they also tell whether J
-    is finite without another pass. With ``outside`` (a static boolean mask of J's shape), a
-    third array, max_j |J_ij| over the entries where the mask is True, comes from the same pass.
+    is finite without another pass.
     """
     a = jnp.abs(J)
     zero = jnp.zeros((), J.dtype)
-    if outside is None:
-        return jax.lax.reduce((a, a), (zero, zero),
-                              lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])), (1,))
-    out = jnp.where(outside, a, 0.0)
-    return jax.lax.reduce((a, a, out), (zero, zero, zero),
-                          lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1]),
-                                        jnp.maximum(x[2], y[2])), (1,))
+    return jax.lax.reduce((a, a), (zero, zero),
+                          lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])), (1,))
 
 
 def equilibrate(J, row_max=None):
@@ -357,30 +353,96 @@ def band_pays(band: Band | None) -> bool:
     return band is not None and band.n >= BAND_MIN_N and band_cost(band) <= 2 * band.n
 
 
-def _band_layout(band: Band):
-    """Static gather indices that lay a permuted (n, n) matrix out as n + kl band rows.
+class _BandLayout(NamedTuple):
+    """Static index arrays of a band (numpy, built at trace time)."""
 
-    Band row s is permuted row s from permuted column max(s - kl, 0) on, ``width`` entries:
-    rows 0..kl-1 start the elimination's window, row kl + k joins it at step k. Returns the
-    flat indices into the original (n, n) matrix, the mask of real entries, the original row
-    of each band row (0 for padding) with its mask, and, for every permuted column, the flat
-    positions in the band that hold it (padded with one past the end).
+    row_of: Any  # (n + kl,) original row of each band row (0 for padding)
+    row_valid: Any  # (n + kl,) band row is a real row
+    col: Any  # (n + kl, w) permuted column of each entry (clipped to n - 1)
+    valid: Any  # (n + kl, w) entry lies in the matrix and inside the band
+    col_pos: Any  # (n, depth) flat band positions holding each permuted column, padded
+    dense: Any  # (n + kl, w) flat index of each entry into the original (n, n) matrix
+    compressed: Any  # (n + kl, w) flat index into the compressed Jacobian (n, w)
+
+
+def _band_layout(band: Band) -> _BandLayout:
+    """Lay a matrix with this band out as n + kl band rows of ``width`` entries.
+
+    Band row s is permuted row s from permuted column max(s - kl, 0) on: rows 0..kl-1 start
+    the elimination's window, row kl + k joins it at step k.
     """
-    n, kl, w = band.n, band.kl, band.width
+    n, kl, ku, w = band.n, band.kl, band.ku, band.width
     rows, cols = np.asarray(band.rows), np.asarray(band.cols)
     s = np.arange(n + kl)
     pr = np.broadcast_to(s[:, None], (n + kl, w))
     pc = np.maximum(s - kl, 0)[:, None] + np.arange(w)[None, :]
-    valid = (pr < n) & (pc < n)
-    flat = np.where(valid, rows[np.minimum(pr, n - 1)] * n + cols[np.minimum(pc, n - 1)], 0)
-    row_valid = s < n
-    row_of = np.where(row_valid, rows[np.minimum(s, n - 1)], 0)
+    valid = (pr < n) & (pc < n) & (pc - pr <= ku) & (pr - pc <= kl)
+    r_, c_ = rows[np.minimum(pr, n - 1)], np.minimum(pc, n - 1)
     where_col = [np.flatnonzero((pc == j) & valid) for j in range(n)]
-    depth = max(len(p) for p in where_col)
-    col_pos = np.full((n, depth), (n + kl) * w)
+    col_pos = np.full((n, max(len(p) for p in where_col)), (n + kl) * w)
     for j, p in enumerate(where_col):
         col_pos[j, :len(p)] = p
-    return flat, valid, row_of, row_valid, col_pos, np.minimum(pc, n - 1)
+    row_valid = s < n
+    return _BandLayout(np.where(row_valid, rows[np.minimum(s, n - 1)], 0), row_valid, c_, valid,
+                       col_pos, np.where(valid, r_ * n + cols[c_], 0),
+                       np.where(valid, r_ * w + c_ % w, 0))
+
+
+def band_seeds(band: Band):
+    """(n, w + 1) tangent directions that give a banded C_q in w + 1 jvps instead of n.
+
+    Column c < w sums the unit vectors of the permuted columns j with j % w == c: inside the
+    band no row touches two of them, so C_q times it holds each of their entries unmixed
+    (a compressed Jacobian, as Curtis, Powell and Reid colour columns). The last column is
+    a probe v with v_j = 1 + j / n (permuted order) for :func:`band_check`.
+    """
+    n, w = band.n, band.width
+    cols = np.asarray(band.cols)
+    S = np.zeros((n, w + 1))
+    S[cols, np.arange(n) % w] = 1.0
+    S[cols, w] = 1.0 + np.arange(n) / n
+    return S
+
+
+def band_rows(J, band: Band):
+    """The band rows (B, n + kl, w) of dense Jacobians J (B, n, n); entries outside ignored."""
+    lay = _band_layout(band)
+    B, n, _ = J.shape
+    return jnp.where(lay.valid, J.reshape(B, n * n)[:, lay.dense], 0.0)
+
+
+def band_rows_compressed(T, band: Band):
+    """The band rows (B, n + kl, w) from compressed Jacobians T (B, n, w) = C_q times the
+    first w columns of :func:`band_seeds`."""
+    lay = _band_layout(band)
+    B, n, w = T.shape
+    return jnp.where(lay.valid, T.reshape(B, n * w)[:, lay.compressed], 0.0)
+
+
+def band_row_norms(G):
+    """(row sums, row maxima) of |C_q| from its band rows G (B, n + kl, w), in band-row order
+    (padding rows give 0): the same values as :func:`row_norms` when C_q lies in the band."""
+    a = jnp.abs(G)
+    return jnp.sum(a, axis=2), jnp.max(a, axis=2)
+
+
+def band_check(G, probe, band: Band):
+    """Per lane: does C_q lie in the band? ``probe`` (B, n) is C_q v for the last column v of
+    :func:`band_seeds`, evaluated by the caller; here it is compared with G v. An entry of
+    C_q outside the band is either missing from G or mixed into an entry of G whose column
+    has another v_j (they differ by at least w / n), so either way G v misses it by a
+    multiple of that entry. The test allows for rounding: 64 n eps times sum_j |C_ij| v_j,
+    so an outside entry below that (harmless to a Newton step) can pass.
+    """
+    lay = _band_layout(band)
+    n = band.n
+    v = (1.0 + np.arange(n) / n)[lay.col]  # (n + kl, w)
+    recon = jnp.sum(G * v, axis=2)  # band-row order
+    bound = jnp.sum(jnp.abs(G) * v, axis=2)
+    want = probe[:, lay.row_of]
+    eps = jnp.finfo(G.dtype).eps
+    ok = ~(jnp.abs(recon - want) > 64 * n * eps * (bound + jnp.abs(want))) | ~lay.row_valid
+    return jnp.all(ok, axis=1)
 
 
 def _band_eliminate(window, rows, rhs_window, rhs):
@@ -430,32 +492,33 @@ def _band_back_substitute(U, y):
     return jax.lax.scan(step, after, (U, y), reverse=True)[1]
 
 
-def band_newton_steps(J, r, band: Band, row_max=None, finite=None):
-    """Newton steps dq with J dq = -r for a chunk: J (B, n, n), r (B, n); zero if singular.
+def band_newton_steps(G, r, band: Band, row_max=None, finite=None):
+    """Newton steps dq with C_q dq = -r for a chunk, from C_q's band rows G (B, n + kl, w)
+    (:func:`band_rows`, :func:`band_rows_compressed`) and r (B, n); zero where singular.
 
-    The same contract as :func:`newton_step` (equilibration, pivot test ``n * eps``, a
-    non-finite lane zeroed), but for a J whose nonzeros all lie in ``band``: entries outside
-    it are ignored, so the caller must check that they are zero. Only the band is read from
-    J; the elimination runs batch-last, each step one vector operation over the lanes.
+    The same contract as :func:`newton_step` (row and column equilibration, pivot test
+    ``n * eps``, a non-finite lane zeroed): C_q is taken to lie inside ``band``, so the caller
+    checks that it does. ``row_max``: the row maxima of |G| (:func:`band_row_norms`), if the
+    caller has them. The elimination runs batch-last, each step one vector operation over the
+    lanes.
     """
-    B, n, _ = J.shape
+    B = G.shape[0]
+    n, kl = band.n, band.kl
+    lay = _band_layout(band)
     if row_max is None:
-        row_max = jnp.max(jnp.abs(J), axis=2)
-    kl = band.kl
-    flat, valid, row_of, row_valid, col_pos, pc = _band_layout(band)
-    G = jnp.where(valid, J.reshape(B, n * n)[:, flat], 0.0)  # (B, n + kl, w)
-    row_scale = jnp.where(row_valid, _safe_reciprocal(row_max)[:, row_of], 0.0)
+        row_max = jnp.max(jnp.abs(G), axis=2)
+    row_scale = _safe_reciprocal(row_max)  # (B, n + kl); padding rows are 0
     G = G * row_scale[:, :, None]
-    # column max-norms of the row-scaled band (the whole column when J is inside the band)
+    # column max-norms of the row-scaled band, in permuted column order
     padded = jnp.concatenate([jnp.abs(G).reshape(B, -1), jnp.zeros((B, 1), G.dtype)], axis=1)
-    col_scale = _safe_reciprocal(jnp.max(padded[:, col_pos], axis=2))  # (B, n), permuted order
-    G = G * col_scale[:, pc]
+    col_scale = _safe_reciprocal(jnp.max(padded[:, lay.col_pos], axis=2))
+    G = G * col_scale[:, lay.col]
     if finite is not None:
         G = jnp.where(finite[:, None, None], G, 0.0)
-    b = -r[:, row_of] * row_scale
+    b = jnp.where(lay.row_valid, -r[:, lay.row_of], 0.0) * row_scale
     G, b = jnp.moveaxis(G, 0, -1), jnp.moveaxis(b, 0, -1)  # batch-last
     U, y = _band_eliminate(G[:kl], G[kl:], b[:kl], b[kl:])
-    eps = jnp.finfo(J.dtype).eps
+    eps = jnp.finfo(G.dtype).eps
     singular = ~(jnp.min(jnp.abs(U[:, 0]), axis=0) > n * eps)
     x = jnp.moveaxis(_band_back_substitute(U, y), 0, -1) * col_scale  # (B, n), permuted order
     inverse = np.empty(n, int)

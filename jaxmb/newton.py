@@ -184,19 +184,35 @@ def _backtrack(f, q, r, dq):
     return q + alpha * dq
 
 
-def _jacobian(f, q, outside=None):
-    """C_q at q (as evaluated: not masked), its infinity norm, whether it is finite, its row
-    max-norms and whether it is zero wherever ``outside`` (a static (m, n) mask, or None) is
-    True, all from one pass over C_q (an overflowing row sum counts as non-finite)."""
+def _jacobian(f, q):
+    """C_q at q (as evaluated: not masked), its infinity norm, whether it is finite, and its
+    row max-norms, all from one pass over C_q (an overflowing row sum counts as non-finite)."""
     J = jax.jacfwd(f)(q)
     if not J.size:
         zero = jnp.zeros((), J.dtype)
-        return J, zero, jnp.ones((), bool), jnp.zeros(J.shape[:1], J.dtype), jnp.ones((), bool)
-    norms = _linalg.row_norms(J, outside)
-    finite = jnp.all(jnp.isfinite(norms[0]))
-    # a non-finite lane counts as inside: its step is discarded whatever the solver does
-    inside = jnp.ones((), bool) if outside is None else jnp.all(norms[2] == 0) | ~finite
-    return J, jnp.max(norms[0]), finite, norms[1], inside
+        return J, zero, jnp.ones((), bool), jnp.zeros(J.shape[:1], J.dtype)
+    row_sum, row_max = _linalg.row_norms(J)
+    finite = jnp.all(jnp.isfinite(row_sum))
+    return J, jnp.max(row_sum), finite, row_max
+
+
+def _band_jacobians(f, band, q):
+    """For a chunk q (B, n): C_q's band rows from w + 1 jvps per lane (not n), with the same
+    norms and finiteness as :func:`_jacobian`, and whether each lane's C_q lies in the band
+    (:func:`jaxmb._linalg.band_check`; a non-finite lane counts as inside, its step is
+    discarded anyway)."""
+    seeds = jnp.asarray(_linalg.band_seeds(band), q.dtype)
+
+    def directional(q_):
+        return jax.vmap(lambda s: jax.jvp(f, (q_,), (s,))[1], in_axes=1, out_axes=1)(seeds)
+
+    T = jax.vmap(directional)(q)  # (B, n, w + 1)
+    w = band.width
+    G = _linalg.band_rows_compressed(T[:, :, :w], band)
+    row_sum, row_max = _linalg.band_row_norms(G)
+    finite = jnp.all(jnp.isfinite(row_sum), axis=1) & jnp.all(jnp.isfinite(T[:, :, w]), axis=1)
+    inside = _linalg.band_check(G, T[:, :, w], band) | ~finite
+    return G, jnp.max(row_sum, axis=1), finite, row_max, inside
 
 
 def _residual(f, q):
@@ -277,8 +293,7 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
     per_matrix = cfg.per_matrix and cfg.solver in ("lu", "band")  # "gauss" calls no LAPACK
     lanes = (lambda fn: (lambda *a: jax.lax.map(lambda x: fn(*x), a))) if per_matrix \
         else jax.vmap
-    outside = None if cfg.band is None else ~cfg.band.inside()
-    jacobians = jax.vmap(lambda q: _jacobian(f, q, outside))
+    jacobians = jax.vmap(lambda q: _jacobian(f, q))
     tolerances = jax.vmap(lambda s, q: _tolerance(atol, rtol, s, q))
     chord = cfg.jacobian_every > 1
 
@@ -287,27 +302,34 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
         return lanes(lambda J_, r_, m_, f_: _linalg.newton_step(J_, r_, solver, m_, f_))(
             J, r, row_max, j_finite)
 
-    def band_steps(J, r, row_max, j_finite):
-        return _linalg.band_newton_steps(J, r, cfg.band, row_max, j_finite)
-
     def newton_steps(q, r):
         """Fresh C_q at every lane and the full Newton step from it."""
-        J, scale, j_finite, row_max, inside = jacobians(q)
+        if cfg.solver == "band":
+            G, scale, j_finite, row_max, inside = _band_jacobians(f, cfg.band, q)
+
+            def banded(q, r):
+                dq, singular = _linalg.band_newton_steps(G, r, cfg.band, row_max, j_finite)
+                return dq, singular, scale, j_finite
+
+            def dense(q, r):
+                J, scale_, j_finite_, row_max_ = jacobians(q)
+                return (*dense_steps(J, r, row_max_, j_finite_), scale_, j_finite_)
+
+            # The band came from C_q's sparsity at a few points. Should some lane's C_q leave
+            # it (a branch in C that the samples missed), this pass takes dense LU steps.
+            dq, singular, scale, j_finite = jax.lax.cond(jnp.all(inside), banded, dense, q, r)
+            return dq, singular, scale, j_finite, tolerances(scale, q)
+        J, scale, j_finite, row_max = jacobians(q)
         tol = tolerances(scale, q)
         if cfg.solver == "lstsq":
             J = jnp.where(j_finite[:, None, None], J, 0.0)
             dq, singular = jax.vmap(_linalg.lstsq_step)(J, _linalg.svd_lanes(J), r, tol)
-        elif cfg.solver == "band":
-            # the band came from C_q's sparsity at a few points; should a lane's C_q leave it
-            # (a branch in C that the samples missed), this pass takes dense LU steps instead
-            dq, singular = jax.lax.cond(jnp.all(inside), band_steps, dense_steps,
-                                        J, r, row_max, j_finite)
         else:
             dq, singular = dense_steps(J, r, row_max, j_finite)
         return dq, singular, scale, j_finite, tol
 
     def refresh(q):
-        J, scale, j_finite, row_max, _ = jacobians(q)
+        J, scale, j_finite, row_max = jacobians(q)
         keep = lanes(lambda J_, m_, f_: _linalg.factor(J_, cfg.solver, m_, f_))(
             J, row_max, j_finite)
         return keep, scale, j_finite

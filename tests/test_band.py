@@ -60,14 +60,36 @@ def test_band_structure_rejects_what_it_cannot_band():
     assert not _linalg.band_pays(_linalg.band_structure(np.eye(8, dtype=bool)))  # n < 16
 
 
-def test_row_norms_with_a_mask_give_the_max_outside_it(rng):
-    J = rng.normal(size=(3, 5, 6))
-    mask = rng.random((5, 6)) < 0.3
-    J[2][~mask] = np.nan  # NaN only inside: the masked max stays finite
-    s, mx, out = jax.jit(jax.vmap(lambda a: _linalg.row_norms(a, mask)))(J)
-    np.testing.assert_array_equal(np.asarray(out), np.where(mask, np.abs(J), 0).max(axis=2))
-    np.testing.assert_allclose(np.asarray(s[:2]), np.abs(J[:2]).sum(axis=2), rtol=1e-15)
-    np.testing.assert_array_equal(np.asarray(mx[:2]), np.abs(J[:2]).max(axis=2))
+def test_compressed_jacobian_gives_the_band_and_the_check_sees_what_leaves_it(rng):
+    """w + 1 jvps along band_seeds give the same band rows as the dense Jacobian; an entry
+    outside the band, mixed into the band or lost, fails band_check; rounding does not."""
+    n, B = 30, 4
+    A, pattern = _scrambled(rng, n, 2, 3, B)
+    band = _linalg.band_structure(pattern)
+    S = _linalg.band_seeds(band)
+    w = band.width
+
+    def compressed(M):
+        T = M @ S  # what jvps of a linear C(q) = M q along the seeds give
+        return _linalg.band_rows_compressed(T[:, :, :w], band), T[:, :, w]
+
+    G, probe = compressed(A)
+    np.testing.assert_allclose(np.asarray(G), np.asarray(_linalg.band_rows(A, band)),
+                               rtol=1e-15, atol=1e-15)
+    sums, maxes = _linalg.band_row_norms(G)
+    lay = _linalg._band_layout(band)
+    np.testing.assert_allclose(np.sort(np.asarray(sums)[:, lay.row_valid], axis=1),
+                               np.sort(np.abs(A).sum(axis=2), axis=1), rtol=1e-14)
+    assert np.asarray(_linalg.band_check(G, probe, band)).all()
+    # a relative 1e-15 perturbation of the probe (rounding) still passes
+    assert np.asarray(_linalg.band_check(G, probe * (1 + 1e-15), band)).all()
+    # outside entries of several sizes, each in one lane
+    i, j = np.nonzero(~band.inside())
+    bad = A.copy()
+    for lane, k, size in ((0, 0, 1.0), (1, len(i) // 2, 1e-3), (2, len(i) - 1, 1e-8)):
+        bad[lane, i[k], j[k]] = size
+    G, probe = compressed(bad)
+    assert list(np.asarray(_linalg.band_check(G, probe, band))) == [False, False, False, True]
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -81,7 +103,8 @@ def test_band_steps_solve_like_numpy(rng, dtype):
     A[5, 2, 2] = np.nan  # a non-finite lane
     finite = np.isfinite(A).all(axis=(1, 2))
     band = _linalg.band_structure(pattern)
-    steps = jax.jit(lambda a, b, f: _linalg.band_newton_steps(a, b, band, None, f))
+    steps = jax.jit(lambda a, b, f: _linalg.band_newton_steps(
+        _linalg.band_rows(a, band), b, band, None, f))
     dq, singular = steps(A.astype(dtype), r.astype(dtype), finite)
     dq, singular = np.asarray(dq), np.asarray(singular)
     assert list(np.flatnonzero(singular)) == [3, 5]
@@ -101,14 +124,16 @@ def test_band_steps_under_vmap_and_grad(rng):
     r = rng.normal(size=(6, n))
     band = _linalg.band_structure(pattern)
     # vmap over an extra axis: the same as one call on the flattened chunk
-    f = jax.vmap(lambda a, b: _linalg.band_newton_steps(a, b, band)[0])
+    def steps(a, b):
+        return _linalg.band_newton_steps(_linalg.band_rows(a, band), b, band)[0]
+
+    f = jax.vmap(steps)
     np.testing.assert_allclose(np.asarray(f(A.reshape(2, 3, n, n), r.reshape(2, 3, n))),
-                               np.asarray(_linalg.band_newton_steps(A, r, band)[0])
-                               .reshape(2, 3, n), rtol=1e-12)
+                               np.asarray(steps(A, r)).reshape(2, 3, n), rtol=1e-12)
 
     # the step is differentiable in the right-hand side: d dq / d r = -J^-1
     def first(b):
-        return _linalg.band_newton_steps(A[:1], b[None], band)[0][0, 0]
+        return steps(A[:1], b[None])[0, 0]
 
     g = jax.grad(first)(jnp.asarray(r[0]))
     np.testing.assert_allclose(np.asarray(g), -np.linalg.inv(A[0])[0], rtol=1e-9, atol=1e-12)
