@@ -632,14 +632,20 @@ _CACHE_TARGET = 32 * 2**20  # working set per chunk: larger chunks pay less per-
 # n = 9 is the cap, 64 for n = 90 the floor).
 
 
-def _chunk_size(m, n, itemsize, memory_budget):
+def _chunk_size(m, n, itemsize, memory_budget, band=None):
     """Guesses per kernel call: a power of two in [64, 4096].
 
     Small enough that one chunk's working set (C_q, its factors, the jvp temporaries) stays
     near the CPU caches, where the kernel runs fastest, and never above ``memory_budget``.
+    Banded steps (``band``) keep no dense C_q, so more lanes fit the cache; the budget still
+    allows for the dense C_q of a pass that falls back to it.
     """
     per_lane = itemsize * (3 * m * n + n * n + 10 * n + 4 * m + 16)
-    c = max(min(_CACHE_TARGET, int(memory_budget)) // per_lane, 1)
+    # banded: the w + 1 jvps and the band rows; 32 n (w + 1) words put the 30- and
+    # 90-coordinate loops at 512 and 128 lanes, the best of 64-2048 in A/B runs (128 lanes ran
+    # 1.3x faster than 64 on the 90-coordinate loop; 512 and 1024 were level on the other)
+    cached = per_lane if band is None else itemsize * 32 * n * (band.width + 1)
+    c = max(min(_CACHE_TARGET // cached, int(memory_budget) // per_lane), 1)
     c = 1 << (c.bit_length() - 1)
     return int(min(max(c, _SMALL_CHUNK), _MAX_CHUNK))
 
@@ -677,7 +683,8 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                   linear_solver, m=m)
     cfg = _with_band(cons, cfg, q0s, t, params, linear_solver)
     if chunk_size is None:
-        chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY)
+        chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY,
+                                 cfg.band)
     elif not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     chunk_size = int(chunk_size)

@@ -392,6 +392,12 @@ def test_memory_budget_bounds_the_chunk():
     assert _chunk_size(90, 90, 8, 2**40) == 64
     assert _chunk_size(2, 2, 8, 2**40) == 4096
     assert _chunk_size(9, 9, 8, 2**20) <= 256
+    # banded steps keep no dense C_q, so more lanes fit the cache; the budget still counts it
+    from jaxmb._linalg import Band
+
+    band = Band(tuple(range(90)), tuple(range(90)), 2, 4)
+    assert _chunk_size(90, 90, 8, 2**40, band) == 128
+    assert _chunk_size(90, 90, 8, 2**25, band) == 64
     m = jaxmb.models.closed_chain(10)
     rng = np.random.default_rng(2)
     q0s = m.q0 + 0.05 * rng.normal(size=(130, 30))
