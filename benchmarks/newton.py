@@ -252,15 +252,19 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
         bad[B // 2] = _pathological(key, prob)
         strag = {}
         for peer in [p for p in peers if p in ("jaxmb", "naive", "numpy")]:
-            if peer == "numpy":
-                _, _, clean, _ = time_host(numpy_newton, prob.residual_jacobian, q0s, prob.t,
-                                           repeats)
-                _, _, slow, _ = time_host(numpy_newton, prob.residual_jacobian, bad, prob.t,
-                                          repeats)
-            else:
+            # clean and straggler runs alternate, best of each, so that a change of machine
+            # load during the measurement hits both alike
+            clean = slow = np.inf
+            if peer != "numpy":
                 run = {"naive": make_naive, "jaxmb": make_jaxmb}[peer](prob.model, prob.t)
-                _, _, clean, _ = time_jax(run, jnp.asarray(q0s), params, repeats)
-                _, _, slow, _ = time_jax(run, jnp.asarray(bad), params, repeats)
+            for _ in range(max(repeats, 3)):
+                if peer == "numpy":
+                    c = time_host(numpy_newton, prob.residual_jacobian, q0s, prob.t, 1)[2]
+                    s = time_host(numpy_newton, prob.residual_jacobian, bad, prob.t, 1)[2]
+                else:
+                    c = time_jax(run, jnp.asarray(q0s), params, 1)[2]
+                    s = time_jax(run, jnp.asarray(bad), params, 1)[2]
+                clean, slow = min(clean, c), min(slow, s)
             strag[peer] = dict(clean_s=clean, straggler_s=slow, ratio=slow / clean)
         result["straggler"] = strag
     return result
