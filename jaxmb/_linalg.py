@@ -25,6 +25,7 @@ units of the equations or the coordinates. A zero row or column is singular.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -365,6 +366,7 @@ class _BandLayout(NamedTuple):
     compressed: Any  # (n + kl, w) flat index into the compressed Jacobian (n, w)
 
 
+@functools.lru_cache(maxsize=64)
 def _band_layout(band: Band) -> _BandLayout:
     """Lay a matrix with this band out as n + kl band rows of ``width`` entries.
 
