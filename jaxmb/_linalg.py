@@ -396,14 +396,20 @@ def band_seeds(band: Band):
     Column c < w sums the unit vectors of the permuted columns j with j % w == c: inside the
     band no row touches two of them, so C_q times it holds each of their entries unmixed
     (a compressed Jacobian, as Curtis, Powell and Reid colour columns). The last column is
-    a probe v with v_j = 1 + j / n (permuted order) for :func:`band_check`.
+    the probe of :func:`band_check`, :func:`_band_probe` in permuted order.
     """
     n, w = band.n, band.width
     cols = np.asarray(band.cols)
     S = np.zeros((n, w + 1))
     S[cols, np.arange(n) % w] = 1.0
-    S[cols, w] = 1.0 + np.arange(n) / n
+    S[cols, w] = _band_probe(n)
     return S
+
+
+def _band_probe(n):
+    """n fixed pseudo-random values in [1, 2]: no linear relation among them (a probe linear in
+    j would let outside entries at j - w and j + w cancel each other exactly)."""
+    return np.random.default_rng(20261215).uniform(1.0, 2.0, n)
 
 
 def band_rows(J, band: Band):
@@ -430,20 +436,21 @@ def band_row_norms(G):
 
 def band_check(G, probe, band: Band):
     """Per lane: does C_q lie in the band? ``probe`` (B, n) is C_q v for the last column v of
-    :func:`band_seeds`, evaluated by the caller; here it is compared with G v. An entry of
-    C_q outside the band is either missing from G or mixed into an entry of G whose column
-    has another v_j (they differ by at least w / n), so either way G v misses it by a
-    multiple of that entry. The test allows for rounding: 64 n eps times sum_j |C_ij| v_j,
-    so an outside entry below that (harmless to a Newton step) can pass.
+    :func:`band_seeds`, evaluated by the caller; here it is compared with G v. An entry e of
+    C_q outside the band is either missing from G or mixed into an entry of G in a column
+    with another v_j, so G v misses it by e (v_j' - v_j) or e v_j'. The values of v are
+    random, so several outside entries in one row cancel only by coincidence. The test allows
+    for rounding, 16 eps (sum_j |C_ij| v_j + |C_q v|_i): an outside entry of about that size
+    relative to its row can pass (in float64 1e-14; in float32 1e-5, which can slow Newton's
+    convergence but not change a status, which C decides).
     """
     lay = _band_layout(band)
-    n = band.n
-    v = (1.0 + np.arange(n) / n)[lay.col]  # (n + kl, w)
+    v = _band_probe(band.n)[lay.col]  # (n + kl, w)
     recon = jnp.sum(G * v, axis=2)  # band-row order
     bound = jnp.sum(jnp.abs(G) * v, axis=2)
     want = probe[:, lay.row_of]
     eps = jnp.finfo(G.dtype).eps
-    ok = ~(jnp.abs(recon - want) > 64 * n * eps * (bound + jnp.abs(want))) | ~lay.row_valid
+    ok = ~(jnp.abs(recon - want) > 16 * eps * (bound + jnp.abs(want))) | ~lay.row_valid
     return jnp.all(ok, axis=1)
 
 
@@ -484,6 +491,8 @@ def _band_back_substitute(U, y):
     """x with U x = y for U's band rows (n, w, B) from :func:`_band_eliminate`; batch-last.
     Zero pivots are replaced by 1 (such a lane is singular and its step discarded)."""
     w = U.shape[1]
+    if w == 1:  # a diagonal matrix
+        return y / jnp.where(U[:, 0] != 0, U[:, 0], 1.0)
 
     def step(after, inputs):
         u, yk = inputs  # after: x_{k+1} .. x_{k+w-1}

@@ -302,8 +302,9 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
         return lanes(lambda J_, r_, m_, f_: _linalg.newton_step(J_, r_, solver, m_, f_))(
             J, r, row_max, j_finite)
 
-    def newton_steps(q, r):
-        """Fresh C_q at every lane and the full Newton step from it."""
+    def newton_steps(q, r, active):
+        """Fresh C_q at every lane and the full Newton step from it (``active``: the lanes
+        still running, whose C_q decides whether a structured pass is exact)."""
         if cfg.solver == "band":
             G, scale, j_finite, row_max, inside = _band_jacobians(f, cfg.band, q)
 
@@ -317,7 +318,8 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
 
             # The band came from C_q's sparsity at a few points. Should some lane's C_q leave
             # it (a branch in C that the samples missed), this pass takes dense LU steps.
-            dq, singular, scale, j_finite = jax.lax.cond(jnp.all(inside), banded, dense, q, r)
+            dq, singular, scale, j_finite = jax.lax.cond(jnp.all(inside | ~active), banded,
+                                                         dense, q, r)
             return dq, singular, scale, j_finite, tolerances(scale, q)
         J, scale, j_finite, row_max = jacobians(q)
         tol = tolerances(scale, q)
@@ -361,7 +363,7 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
             dq, singular = lanes(lambda k_, r_: _linalg.solve(k_, r_, cfg.solver))(keep, r_in)
             age = jnp.where(redo, 1, age + 1)
         else:
-            dq, singular, scale, j_finite, tol = newton_steps(st.q, r_in)
+            dq, singular, scale, j_finite, tol = newton_steps(st.q, r_in, active)
         new, r2, rn2, rf2 = update_all(st, r_in, rnorm, r_finite, tol, dq, singular,
                                        j_finite)
 
@@ -579,10 +581,10 @@ _OPTIONS_DOC = """
         square n >= 16 when C_q is banded after reordering its rows and columns, as chains of
         bodies are), or one of "gauss", "lu" (dense LU), "band", "lstsq". "band" reads the
         sparsity of C_q at a few guesses and finds a row and column order that makes it
-        banded; a pass where some guess's C_q has a nonzero outside that band takes dense LU
-        steps instead, so the result never rests on the sampled pattern. With traced
-        arguments (inside a user's jit, vmap or grad) there is no pattern to read, and
-        "band" takes dense LU steps. Full Newton steps only (``jacobian_every=1``)."""
+        banded; each pass checks every running guess's C_q against that band (one extra jvp
+        along a random probe), and a pass where one leaves it takes dense LU steps instead.
+        With traced arguments (inside a user's jit, vmap or grad) there is no pattern to read,
+        and "band" takes dense LU steps. Full Newton steps only (``jacobian_every=1``)."""
 
 
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,

@@ -83,6 +83,13 @@ def test_compressed_jacobian_gives_the_band_and_the_check_sees_what_leaves_it(rn
     assert np.asarray(_linalg.band_check(G, probe, band)).all()
     # a relative 1e-15 perturbation of the probe (rounding) still passes
     assert np.asarray(_linalg.band_check(G, probe * (1 + 1e-15), band)).all()
+    # a pair at j - w and j + w of equal size, which a probe linear in j could not see
+    pair = A.copy()
+    k = n // 2
+    pair[0, band.rows[k], band.cols[k - w]] = pair[0, band.rows[k], band.cols[k + w]] = 1.0
+    assert not band.inside()[band.rows[k], band.cols[k - w]]
+    G, probe = compressed(pair)
+    assert not bool(_linalg.band_check(G, probe, band)[0])
     # outside entries of several sizes, each in one lane
     i, j = np.nonzero(~band.inside())
     bad = A.copy()
@@ -235,6 +242,51 @@ def test_a_jacobian_that_leaves_the_sampled_band_takes_dense_steps():
     assert np.asarray(got.converged).all() and (np.asarray(got.q)[:, 0] > 1.0).all()
     np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(want.iterations))
     np.testing.assert_allclose(np.asarray(got.q), np.asarray(want.q), atol=1e-12)
+
+
+@pytest.mark.parametrize("outside", ["single", "cancelling pair"])
+def test_outside_entries_that_a_linear_probe_would_miss_are_caught(outside):
+    """A tridiagonal system whose row 10 gains, on a branch the sampled guesses miss, either
+    6 q13 or 6 (q13 - q14): entries at distance 3 and 4 from a band of width 3. With a probe
+    linear in j the pair shifted the check by amounts that cancel exactly and the banded
+    steps (ignoring it) never converged; the random probe sees both."""
+    n = 20
+
+    def fn(q, t):
+        qm = jnp.concatenate([q[:1] * 0, q[:-1]])
+        qp = jnp.concatenate([q[1:], q[:1] * 0])
+        c = 3 * q + 0.5 * (qm + qp) + 0.1 * q**3 - 1.0
+        c = c.at[0].set(q[0] - 2.0)
+        extra = 6.0 * q[13] if outside == "single" else 6.0 * (q[13] - q[14])
+        return c.at[10].add(jnp.where(q[0] > 1.0, extra, 0.0))
+
+    rng = np.random.default_rng(0)
+    q0s = 0.3 * rng.normal(size=(8, n))
+    q0s[:, 0] = 0.5  # the samples: q0 < 1, no coupling; Newton's first step takes q0 to 2
+    want = jaxmb.solve_batch(fn, q0s, linear_solver="lu")
+    for solver in ("auto", "band"):
+        got = jaxmb.solve_batch(fn, q0s, linear_solver=solver)
+        assert np.asarray(got.converged).all()
+        np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(want.iterations))
+        np.testing.assert_allclose(np.asarray(got.q), np.asarray(want.q), atol=1e-12)
+
+
+def test_a_diagonal_band_solves():
+    """Width-1 bands (kl = ku = 0: decoupled equations) pay, and their steps are divisions."""
+    n = 20
+
+    def fn(q, t):
+        return q**3 + q - 1.0
+
+    cfg = _newton._config(jaxmb.Constraints(fn), jnp.zeros(n), 0.0, None, 50, False, None)
+    q0s = np.random.default_rng(1).normal(size=(5, n))
+    picked = _newton._with_band(jaxmb.Constraints(fn), cfg, q0s, 0.0, None, "auto")
+    assert picked.solver == "band" and picked.band.width == 1
+    sol = jaxmb.solve_batch(fn, q0s)
+    assert np.asarray(sol.converged).all()
+    np.testing.assert_allclose(np.asarray(sol.q), 0.6823278038280193, atol=1e-12)
+    one = jaxmb.solve(lambda q, t: q**3 + q - 1.0, jnp.ones(1), linear_solver="band")
+    assert int(one.status) == Status.CONVERGED
 
 
 def test_band_option_errors():
