@@ -277,13 +277,15 @@ class Band(NamedTuple):
 
     def inside(self):
         """(n, n) bool numpy array, in the original row and column order: True inside the band."""
-        n = self.n
-        rank_r = np.empty(n, int)
-        rank_r[list(self.rows)] = np.arange(n)
-        rank_c = np.empty(n, int)
-        rank_c[list(self.cols)] = np.arange(n)
-        d = rank_c[None, :] - rank_r[:, None]
+        d = _positions(self.cols)[None, :] - _positions(self.rows)[:, None]
         return (d >= -self.kl) & (d <= self.ku)
+
+
+def _positions(order):
+    """Where each original index sits in ``order`` (the inverse permutation)."""
+    pos = np.empty(len(order), int)
+    pos[list(order)] = np.arange(len(order))
+    return pos
 
 
 BAND_MIN_N = 16  # below this LAPACK's dense LU is as fast (0.7 us for n = 9)
@@ -427,13 +429,6 @@ def band_rows_compressed(T, band: Band):
     return jnp.where(lay.valid, T.reshape(B, n * w)[:, lay.compressed], 0.0)
 
 
-def band_row_norms(G):
-    """(row sums, row maxima) of |C_q| from its band rows G (B, n + kl, w), in band-row order
-    (padding rows give 0): the same values as :func:`row_norms` when C_q lies in the band."""
-    a = jnp.abs(G)
-    return jnp.sum(a, axis=2), jnp.max(a, axis=2)
-
-
 def band_check(G, probe, band: Band):
     """Per lane: does C_q lie in the band? ``probe`` (B, n) is C_q v for the last column v of
     :func:`band_seeds`, evaluated by the caller; here it is compared with G v. An entry e of
@@ -509,7 +504,7 @@ def band_newton_steps(G, r, band: Band, row_max=None, finite=None):
 
     The same contract as :func:`newton_step` (row and column equilibration, pivot test
     ``n * eps``, a non-finite lane zeroed): C_q is taken to lie inside ``band``, so the caller
-    checks that it does. ``row_max``: the row maxima of |G| (:func:`band_row_norms`), if the
+    checks that it does. ``row_max``: the row maxima of |G| (:func:`row_norms` of G), if the
     caller has them. The elimination runs batch-last, each step one vector operation over the
     lanes.
     """
@@ -532,7 +527,5 @@ def band_newton_steps(G, r, band: Band, row_max=None, finite=None):
     eps = jnp.finfo(G.dtype).eps
     singular = ~(jnp.min(jnp.abs(U[:, 0]), axis=0) > n * eps)
     x = jnp.moveaxis(_band_back_substitute(U, y), 0, -1) * col_scale  # (B, n), permuted order
-    inverse = np.empty(n, int)
-    inverse[list(band.cols)] = np.arange(n)
-    dq = x[:, inverse]
+    dq = x[:, _positions(band.cols)]
     return jnp.where(singular[:, None], jnp.zeros_like(dq), dq), singular

@@ -209,7 +209,8 @@ def _band_jacobians(f, band, q):
     T = jax.vmap(directional)(q)  # (B, n, w + 1)
     w = band.width
     G = _linalg.band_rows_compressed(T[:, :, :w], band)
-    row_sum, row_max = _linalg.band_row_norms(G)
+    # band rows hold every entry of C_q's rows (padding rows are zero): the same norms
+    row_sum, row_max = jax.vmap(_linalg.row_norms)(G)
     finite = jnp.all(jnp.isfinite(row_sum), axis=1) & jnp.all(jnp.isfinite(T[:, :, w]), axis=1)
     inside = _linalg.band_check(G, T[:, :, w], band) | ~finite
     return G, jnp.max(row_sum, axis=1), finite, row_max, inside

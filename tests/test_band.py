@@ -76,7 +76,7 @@ def test_compressed_jacobian_gives_the_band_and_the_check_sees_what_leaves_it(rn
     G, probe = compressed(A)
     np.testing.assert_allclose(np.asarray(G), np.asarray(_linalg.band_rows(A, band)),
                                rtol=1e-15, atol=1e-15)
-    sums, maxes = _linalg.band_row_norms(G)
+    sums, maxes = jax.vmap(_linalg.row_norms)(G)
     lay = _linalg._band_layout(band)
     np.testing.assert_allclose(np.sort(np.asarray(sums)[:, lay.row_valid], axis=1),
                                np.sort(np.abs(A).sum(axis=2), axis=1), rtol=1e-14)
