@@ -7,7 +7,11 @@
 gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt, for every state of a batch, three ways,
 measured in the same run on the same random states:
 
-- jaxmb: ``jit(vmap(Constraints(fn).acceleration_rhs))``, a jvp of a jvp along (q_dot, 1);
+- jaxmb: ``Constraints(fn).batched("acceleration_rhs")``, a jvp of a jvp along (q_dot, 1)
+  under vmap, compiled by jaxmb, which at the first call times XLA's default and older loop
+  emitters on the batch and keeps the faster (the choice is printed); on states as rows (B, n)
+  and as columns (n, B) (``batch_axis=-1``); also, as a user's own code would be,
+  ``jit(vmap(Constraints(fn).acceleration_rhs))`` in both layouts;
 - hessian: ``jax.hessian`` of C in x = (q, t), materialised as (m, n+1, n+1) per state and
   contracted with v = (q_dot, 1), also under jit(vmap); run in chunks that keep the Hessian
   tensor under ``--hessian-mem-gb`` (a (1e6, 30, 31, 31) float64 tensor is 230 GB);
@@ -125,21 +129,13 @@ def jax_function(build):
 # the three ways to compute gamma
 
 
-def make_jaxmb(fn, **jit_options):
+def make_jaxmb(fn):
     cons = jaxmb.Constraints(fn)
-    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)), **jit_options)
+    return jax.jit(jax.vmap(cons.acceleration_rhs, in_axes=(0, 0, 0, None)))
 
 
-# XLA:CPU's older loop emitters compile gamma's stacked rows into faster code than the default
-# fusion emitters do (see the README); a user asks for them per function, through jit.
-LEGACY_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
-
-
-def legacy_emitters_supported():
-    """Whether this jaxlib accepts LEGACY_EMITTERS as jit compiler options (jaxmb's own probe)."""
-    from jaxmb._compile import _accepted
-
-    return all(_accepted(k, v) for k, v in LEGACY_EMITTERS.items())
+def make_jaxmb_batched(fn, batch_axis=0):
+    return jaxmb.Constraints(fn).batched("acceleration_rhs", batch_axis=batch_axis)
 
 
 def make_jaxmb_soa(fn):
@@ -224,9 +220,8 @@ def bench_mechanism(name, spec, sizes, args, rng):
     m = int(jax.eval_shape(fn, jnp.zeros(n), jnp.zeros(()), jparams).shape[0])
     sym, sym_build = make_sympy(build, n, params)
     peers = dict(jaxmb=make_jaxmb(fn), jaxmb_soa=make_jaxmb_soa(fn), hessian=make_hessian(fn, n),
-                 sympy=sym)
-    if args.legacy:
-        peers["jaxmb_legacy"] = make_jaxmb(fn, compiler_options=LEGACY_EMITTERS)
+                 sympy=sym, batched=make_jaxmb_batched(fn),
+                 batched_soa=make_jaxmb_batched(fn, batch_axis=-1))
     rows = []
     for b in sizes:
         row = bench_size(peers, b, n, m, jparams, args, rng)
@@ -262,10 +257,18 @@ def bench_size(peers, b, n, m, jparams, args, rng):
         "jaxmb_soa_s": lambda: f_cols(qj_cols, qdj_cols, tj, jparams).block_until_ready(),
         "sympy_s": lambda: sym(q_cols, qd_cols, t),
     }
-    f_legacy = peers.get("jaxmb_legacy")
-    if f_legacy is not None:
-        row["max_rel_diff_legacy"] = _rel_diff(f_legacy(qj, qdj, tj, jparams), g_ref)
-        runs["jaxmb_legacy_s"] = lambda: f_legacy(qj, qdj, tj, jparams).block_until_ready()
+    # the tuning happens in the first call (compiles and times each variant): untimed
+    f_batched, f_batched_cols = peers["batched"], peers["batched_soa"]
+    start = time.perf_counter()
+    row["max_rel_diff_batched"] = _rel_diff(f_batched(qj, qdj, tj, jparams), g_ref)
+    row["batched_first_call_s"] = time.perf_counter() - start
+    row["max_rel_diff_batched_soa"] = _rel_diff(
+        np.asarray(f_batched_cols(qj_cols, qdj_cols, tj, jparams)).T, g_ref)
+    row["batched_choice"] = f_batched.choices[next(reversed(f_batched.choices))]
+    row["batched_soa_choice"] = f_batched_cols.choices[next(reversed(f_batched_cols.choices))]
+    runs["batched_s"] = lambda: f_batched(qj, qdj, tj, jparams).block_until_ready()
+    runs["batched_soa_s"] = lambda: f_batched_cols(qj_cols, qdj_cols, tj,
+                                                   jparams).block_until_ready()
     best = _best_times(runs, args.min_time)
     row.update(best)
 
@@ -301,12 +304,11 @@ def _rel_diff(a, b):
 # ---------------------------------------------------------------------------------------------
 # report
 
-def _header(legacy):
-    extra = f" {'legacy':>8}" if legacy else ""
-    extra_ratio = f" {'sympy/legacy':>12}" if legacy else ""
-    return (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'jaxmb':>8} {'(n,B)':>8}{extra}"
-            f" {'sympy':>8} {'hessian':>10} | {'sympy/jaxmb':>11}{extra_ratio}"
-            f" {'hessian/jaxmb':>13} | {'compile':>7} {'max rel diff':>12}")
+def _header():
+    return (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'(B,n)':>8} {'(n,B)':>8} "
+            f"{'jit(B,n)':>8} {'jit(n,B)':>8} {'sympy':>8} {'hessian':>10} | "
+            f"{'sympy/jaxmb':>11} {'sympy/jit':>9} {'hessian/jaxmb':>13} | "
+            f"{'variants':<16} {'compile':>7} {'max rel diff':>12}")
 
 
 def _ns(seconds, batch):
@@ -314,28 +316,31 @@ def _ns(seconds, batch):
 
 
 def _print_row(r):
-    """One line: ns per state, and ratios of each peer to the faster jaxmb layout (plain jit;
-    the legacy-emitter build has a ratio of its own)."""
+    """One line: ns per state, sympy's and the Hessian's time over jaxmb's batched term, and
+    sympy's over the faster plain-jit layout."""
     b = r["batch"]
-    best = min(r["jaxmb_s"], r["jaxmb_soa_s"])
+    best = min(r["batched_s"], r["batched_soa_s"])
+    jit_best = min(r["jaxmb_s"], r["jaxmb_soa_s"])
     star = "*" if r["hessian_timed_states"] < b else " "
     diff = max(r["max_rel_diff_sympy"], r["max_rel_diff_hessian"], r["max_rel_diff_soa"],
-               r.get("max_rel_diff_legacy", 0.0))
-    legacy = "jaxmb_legacy_s" in r
-    extra = f" {_ns(r['jaxmb_legacy_s'], b)}" if legacy else ""
-    extra_ratio = f" {r['sympy_s'] / r['jaxmb_legacy_s']:11.2f}x" if legacy else ""
-    print(f"{r['mechanism']:<13} {r['n']:>3} {b:>7.0e} | {_ns(r['jaxmb_s'], b)} "
-          f"{_ns(r['jaxmb_soa_s'], b)}{extra} {_ns(r['sympy_s'], b)} "
-          f"{1e9 * r['hessian_s'] / b:9.1f}{star} | {r['sympy_s'] / best:10.2f}x{extra_ratio} "
-          f"{r['hessian_s'] / best:12.1f}x | {r['jaxmb_compile_s']:6.2f}s {diff:12.1e}",
-          flush=True)
+               r["max_rel_diff_batched"], r["max_rel_diff_batched_soa"])
+    short = {"default": "default", "legacy emitters": "legacy"}
+    variants = f"{short.get(r['batched_choice'], '?')}/{short.get(r['batched_soa_choice'], '?')}"
+    print(f"{r['mechanism']:<13} {r['n']:>3} {b:>7.0e} | {_ns(r['batched_s'], b)} "
+          f"{_ns(r['batched_soa_s'], b)} {_ns(r['jaxmb_s'], b)} {_ns(r['jaxmb_soa_s'], b)} "
+          f"{_ns(r['sympy_s'], b)} {1e9 * r['hessian_s'] / b:9.1f}{star} | "
+          f"{r['sympy_s'] / best:10.2f}x {r['sympy_s'] / jit_best:8.2f}x "
+          f"{r['hessian_s'] / best:12.1f}x | {variants:<16} {r['jaxmb_compile_s']:6.2f}s "
+          f"{diff:12.1e}", flush=True)
 
 
 _NOTES = """\
-jaxmb: states as rows (B, n); (n,B): jaxmb with states as columns, the layout the sympy peer
-also gets. Ratios are against the faster of the two jaxmb layouts. legacy (--legacy-emitters):
-jaxmb as rows, compiled with jax.jit(..., compiler_options={"xla_cpu_use_fusion_emitters":
-False}), XLA:CPU's older loop emitters. hessian: jax.hessian
+(B,n) and (n,B): jaxmb's Constraints(fn).batched("acceleration_rhs") on states as rows and
+(batch_axis=-1) as columns, the layout the sympy peer gets; its first call (untimed) times
+XLA:CPU's default and older loop emitters on the batch and keeps the faster, shown as
+"variants" (rows/columns). jit(B,n) and jit(n,B): jax.jit(jax.vmap(cons.acceleration_rhs)) as
+a user would write it. sympy/jaxmb and hessian/jaxmb are against the faster batched layout,
+sympy/jit against the faster jit layout; "compile" is jit(B,n)'s. hessian: jax.hessian
 materialised per state, in chunks of at most --hessian-mem-gb; * = timed on the first
 --hessian-max-states states only and scaled to the batch (its chunks are independent, so the
 time is linear in the number of states). max rel diff: largest difference of any peer from
@@ -356,8 +361,6 @@ def main(argv=None):
                          "scale (it costs ~1 ms per state for the 30-coordinate chain)")
     ap.add_argument("--min-time", type=float, default=1.0,
                     help="seconds of repeated runs per timing (best of them is reported)")
-    ap.add_argument("--legacy-emitters", dest="legacy", action="store_true",
-                    help="also time jaxmb compiled with XLA:CPU's legacy loop emitters")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -372,10 +375,7 @@ def main(argv=None):
           f"{platform.python_version()}, numpy {np.__version__}, sympy {sp.__version__}")
     print("gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt; times in ns per state (best of "
           "repeats, after warm-up); ratios > 1 mean jaxmb is faster")
-    if args.legacy and not legacy_emitters_supported():
-        print("this jaxlib does not accept xla_cpu_use_fusion_emitters; --legacy-emitters is off")
-        args.legacy = False
-    header = _header(args.legacy)
+    header = _header()
     print(header)
     print("-" * len(header))
     rng = np.random.default_rng(args.seed)

@@ -14,6 +14,14 @@ The options:
   that gave 1 to 34 % more solves per second (three in-process A/B runs), with identical
   statuses and iteration counts.
 
+- ``xla_cpu_use_fusion_emitters = False`` (XLA:CPU's older loop emitters), not always but as
+  one of two candidates that :func:`tuned_jit` times against each other. The default emitters
+  turn a root concatenation (a user's ``jnp.stack`` of equations, batched by ``vmap``) into a
+  loop that evaluates every shared subexpression, sin and cos included, once per output row;
+  the older ones evaluate it once per state. gamma of the slider-crank runs about 3 times
+  faster with them, the 30-coordinate chain's 0 to 8 % slower, so it is measured per function
+  rather than set.
+
 Each option is probed once (a tiny compile); a jaxlib that does not know it simply does not get
 it. Set the environment variable ``JAXMB_XLA_DEFAULTS=1`` to compile with XLA's defaults
 instead (read at each call, so it can be switched in a running process).
@@ -22,14 +30,17 @@ instead (read at each call, so it can be switched in a running process).
 from __future__ import annotations
 
 import functools
+import math
 import os
+import time
 
 import jax
 import numpy as np
 
-__all__ = ["is_traced", "kernel_jit", "kernel_options"]
+__all__ = ["is_traced", "kernel_jit", "kernel_options", "tuned_jit"]
 
 _OPTIONS = (("xla_cpu_experimental_ynn_fusion_type", ""),)
+LEGACY_EMITTERS = (("xla_cpu_use_fusion_emitters", False),)
 _ENV = "JAXMB_XLA_DEFAULTS"
 
 
@@ -85,3 +96,94 @@ def kernel_jit(fun=None, *, static_argnames=()):
             return plain(*args, **kwargs)
 
     return call
+
+
+_TUNE_ROUNDS = 10
+_TUNE_SECONDS = 0.1
+
+
+class _Tuned:
+    """See :func:`tuned_jit`."""
+
+    def __init__(self, fun, variants):
+        self._fun = fun
+        self._plain = jax.jit(fun)
+        self._variants = variants
+        self._compiled = {}  # variant name -> jax.jit(fun, compiler_options=...)
+        self.choices = {}  # argument signature -> variant name
+        self.timings = {}  # argument signature -> {variant name: seconds of one call}
+        functools.update_wrapper(self, fun)
+
+    def _options(self):
+        base = kernel_options()
+        if not base and os.environ.get(_ENV, "").strip() not in ("", "0"):
+            return {"default": {}}
+        out = {}
+        for name, extra in self._variants:
+            if all(_accepted(k, v) for k, v in extra):
+                out[name] = {**base, **dict(extra)}
+        return out
+
+    def _call(self, name, options, args):
+        jitted = self._compiled.get((name, tuple(sorted(options.items()))))
+        if jitted is None:
+            jitted = self._compiled[(name, tuple(sorted(options.items())))] = (
+                jax.jit(self._fun, compiler_options=options) if options else self._plain)
+        try:
+            return jitted(*args)
+        except ValueError as err:
+            # Concrete arguments, but called while a user's jit is tracing: a nested jit.
+            if jitted is self._plain or "compiler_options" not in str(err):
+                raise
+            return self._plain(*args)
+
+    def __call__(self, *args):
+        if is_traced(args):
+            return self._plain(*args)
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        sig = (tree, tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else type(x))
+                           for x in leaves))
+        candidates = self._options()
+        name = self.choices.get(sig)
+        if name in candidates:
+            return self._call(name, candidates[name], args)
+        if len(candidates) == 1:
+            (name, options), = candidates.items()
+            self.choices[sig] = name
+            return self._call(name, options, args)
+        # First call with this signature: compile every variant and run each once to warm it
+        # up, then time them in interleaved rounds (at least one, more while they are quick:
+        # up to _TUNE_ROUNDS or _TUNE_SECONDS in all), keep the fastest of each and serve the
+        # signature with the fastest variant. The result is the same function either way.
+        for name, options in candidates.items():
+            jax.block_until_ready(self._call(name, options, args))
+        times, out, spent = dict.fromkeys(candidates, math.inf), None, 0.0
+        for _ in range(_TUNE_ROUNDS):
+            for name, options in candidates.items():
+                start = time.perf_counter()
+                result = jax.block_until_ready(self._call(name, options, args))
+                dt = time.perf_counter() - start
+                spent += dt
+                if dt < min(times.values()):
+                    out = result
+                times[name] = min(times[name], dt)
+            if spent >= _TUNE_SECONDS:
+                break
+        self.timings[sig] = times
+        self.choices[sig] = min(times, key=times.get)
+        return out
+
+
+def tuned_jit(fun, variants=(("default", ()), ("legacy emitters", LEGACY_EMITTERS))):
+    """``jax.jit(fun)`` that picks its XLA options by timing them, once per argument signature.
+
+    At the first call with a given tree of shapes and dtypes, ``fun`` is compiled with
+    :func:`kernel_options` plus each variant's options (those this jaxlib accepts), each
+    version is run on the call's own arguments (once to warm up, then timed in interleaved
+    rounds, blocking until ready: more rounds for quick calls, up to 10 or 0.1 s in all), and
+    the fastest serves that signature from then on. ``.choices`` and
+    ``.timings`` record the decisions. Under a transformation (any traced argument) it is the
+    plain ``jax.jit``, which inlines into the caller; with ``JAXMB_XLA_DEFAULTS=1`` it is
+    ``jax.jit`` with XLA's defaults and nothing is timed.
+    """
+    return _Tuned(fun, tuple(variants))

@@ -20,6 +20,7 @@ raise under ``jit``; :meth:`Constraints.check` looks for them eagerly.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 from collections.abc import Callable
@@ -29,7 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Constraints", "DegreesOfFreedom", "as_constraints", "degrees_of_freedom"]
+from . import _compile
+
+__all__ = ["BatchedTerm", "Constraints", "DegreesOfFreedom", "as_constraints", "degrees_of_freedom"]
 
 _JACOBIAN_MODES = ("auto", "fwd", "rev")
 
@@ -43,6 +46,8 @@ _REV_FACTOR = 3
 
 
 def _as_float_array(q, name="q"):
+    if isinstance(q, np.ndarray) and q.dtype.kind not in "biuf":  # strings, objects, complex
+        raise TypeError(f"{name} must be a real floating-point array, got dtype {q.dtype}")
     q = jnp.asarray(q)
     if not (jnp.issubdtype(q.dtype, jnp.floating) or jnp.issubdtype(q.dtype, jnp.integer)
             or q.dtype == jnp.bool_):
@@ -423,6 +428,119 @@ class Constraints:
                 f"the time derivative C_t of {self.name} is not finite at t = {float(t)}: "
                 f"rows {np.flatnonzero(badt).tolist()}")
         return self
+
+    # -- many states at once ------------------------------------------------------------------
+
+    def batched(self, term: str = "acceleration_rhs", *, batch_axis: int = 0) -> BatchedTerm:
+        """One term evaluated at a batch of states, compiled and tuned by jaxmb.
+
+        ``cons.batched("acceleration_rhs")(qs, q_dots, ts, params)`` is
+        ``jax.vmap(cons.acceleration_rhs)`` over the leading axis of ``qs`` (B, n), of
+        ``q_dots`` (B, n) and of ``ts`` (a scalar is shared by all states); ``params`` are
+        shared. It returns the term for every state, with the batch as the leading axis.
+
+        ``batch_axis=-1`` takes states as columns instead: ``qs`` of shape (n, B), and the
+        batch as the last axis of the result ((m, B), or (m, n, B) for C_q). Which layout is
+        faster depends on the function: the 30-coordinate chain's gamma runs about twice as
+        fast on columns, the slider-crank's a little faster on rows. Pick the layout your
+        data is in; a transpose to the other costs a pass over the batch.
+
+        Called with concrete arrays, it compiles the batched term itself and, at the first call
+        with each shape and dtype, times XLA's default and its older loop emitters on that
+        batch and keeps the faster (:func:`jaxmb._compile.tuned_jit`). For gamma of a
+        slider-crank the older emitters are about 3 times faster than what ``jax.jit`` of the
+        same ``vmap`` compiles to; for other functions they can be a little slower, hence the
+        timing. Under a transformation (inside a user's ``jit``, ``vmap`` or ``grad``: any
+        traced argument) it is the plain ``vmap``, and differentiable like it.
+
+        ``term`` names any of the methods in the class docstring's table (``"C"`` for C
+        itself). The callable takes the method's own arguments and keywords.
+        """
+        if batch_axis not in (0, 1, -1):
+            raise ValueError(f"batched: batch_axis must be 0 (states as rows, (B, n)) or -1 "
+                             f"(states as columns, (n, B)), got {batch_axis!r}")
+        return _batched_term(self, term, 0 if batch_axis == 0 else -1)
+
+
+# per-state vectors each term takes after q
+_BATCH_TERMS = {"C": 0, "C_q": 0, "C_t": 0, "C_qt": 0, "C_tt": 0, "velocity_rhs": 0,
+                "C_dot": 1, "quadratic_velocity_term": 1, "acceleration_rhs": 1, "C_ddot": 2}
+
+
+class BatchedTerm:
+    """A term of :class:`Constraints` over a batch of states: see :meth:`Constraints.batched`."""
+
+    def __init__(self, cons: Constraints, term: str, batch_axis: int = 0):
+        if term not in _BATCH_TERMS:
+            raise ValueError(f"batched: unknown term {term!r}; choose one of "
+                             f"{sorted(_BATCH_TERMS)}")
+        self.constraints, self.term, self.batch_axis = cons, term, batch_axis
+        self._method = cons.__call__ if term == "C" else getattr(cons, term)
+        self._signature = inspect.signature(self._method)
+        self._vectors = _BATCH_TERMS[term]
+        in_axes = (batch_axis,) * (1 + self._vectors) + (0, None)
+        self._kernel = _compile.tuned_jit(jax.vmap(self._method, in_axes=in_axes,
+                                                   out_axes=batch_axis))
+
+    def __repr__(self):
+        layout = "" if self.batch_axis == 0 else ", batch_axis=-1"
+        return f"BatchedTerm({self.constraints.name}, {self.term!r}{layout})"
+
+    @property
+    def choices(self):
+        """The compiler variant chosen for each argument signature seen so far."""
+        return dict(self._kernel.choices)
+
+    @property
+    def timings(self):
+        """Seconds of one call of each variant, per argument signature (the tuning runs)."""
+        return dict(self._kernel.timings)
+
+    def __call__(self, q, *args, **kwargs):
+        try:
+            bound = self._signature.bind(q, *args, **kwargs)
+        except TypeError as err:
+            raise TypeError(f"batched {self.term}: {err}; it takes the arguments of "
+                            f"{self.constraints.name}.{self.term}{self._signature}") from None
+        bound.apply_defaults()
+        values = list(bound.arguments.values())
+        q = _batch_array(values[0], "q")
+        layout = "(B, n)" if self.batch_axis == 0 else "(n, B) (batch_axis=-1)"
+        if q.ndim != 2:
+            raise ValueError(f"batched {self.term}: q must have shape {layout}, a batch of "
+                             f"configurations, got shape {q.shape}; for one configuration "
+                             f"call {self.constraints.name}.{self.term} itself")
+        B = q.shape[self.batch_axis]
+        names = list(bound.arguments)
+        vectors = []
+        for name, v in zip(names[1:1 + self._vectors], values[1:1 + self._vectors], strict=True):
+            v = _batch_array(v, name, q.dtype)
+            if v.shape != q.shape:
+                raise ValueError(f"batched {self.term}: {name} must have the shape of q, "
+                                 f"{q.shape}, got {v.shape}")
+            vectors.append(v)
+        t, params = values[1 + self._vectors:]
+        t = _batch_array(t, "t", q.dtype)
+        if t.ndim == 0:
+            t = jnp.broadcast_to(t, (B,))
+        elif t.shape != (B,):
+            raise ValueError(f"batched {self.term}: t must be a scalar or have shape "
+                             f"({B},), one time per state, got shape {t.shape}")
+        return self._kernel(q, *vectors, t, params)
+
+
+def _batch_array(x, name, dtype=None):
+    """x as a floating array (of ``dtype`` if given), without a dispatch when it already is one:
+    this runs on every call of a batched term."""
+    if not (isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating)):
+        x = _as_float_array(x, name)
+    return x if dtype is None or x.dtype == dtype else x.astype(dtype)
+
+
+@functools.lru_cache(maxsize=256)
+def _batched_term(cons: Constraints, term: str, batch_axis: int) -> BatchedTerm:
+    # equal Constraints (the same fn) share one BatchedTerm, so its compiles and choices
+    return BatchedTerm(cons, term, batch_axis)
 
 
 def _count(lo, hi):

@@ -69,3 +69,26 @@ def test_kernel_jit_under_user_transformations():
     np.testing.assert_allclose(g, fd)
     with pytest.raises(TypeError):
         f(x)  # a genuine error in the call is raised, not swallowed by the fallback
+
+
+def test_tuned_jit_times_the_variants_it_can_compile(monkeypatch):
+    monkeypatch.delenv("JAXMB_XLA_DEFAULTS", raising=False)
+    bogus = (("xla_this_option_does_not_exist", True),)
+    f = _compile.tuned_jit(lambda x, s: s * jnp.sin(x) ** 2,
+                           variants=(("default", ()), ("legacy", _compile.LEGACY_EMITTERS),
+                                     ("bogus", bogus)))
+    x = jnp.linspace(0.0, 3.0, 1000)
+    np.testing.assert_allclose(f(x, 2.0), 2.0 * np.sin(np.asarray(x)) ** 2, rtol=1e-12)
+    (sig, choice), = f.choices.items()
+    legacy_ok = all(_compile._accepted(k, v) for k, v in _compile.LEGACY_EMITTERS)
+    if legacy_ok:
+        times = f.timings[sig]
+        assert set(times) == {"default", "legacy"}  # the unknown option is never compiled
+        assert choice == min(times, key=times.get)
+    # served from the choice afterwards, and plain jit (inlined) under a user's jit
+    np.testing.assert_allclose(f(x, 3.0), 3.0 * np.sin(np.asarray(x)) ** 2, rtol=1e-12)
+    np.testing.assert_allclose(jax.jit(f)(x, 3.0), 3.0 * np.sin(np.asarray(x)) ** 2,
+                               rtol=1e-12)
+    assert len(f.choices) == 1
+    g = jax.grad(lambda s: jnp.sum(f(x, s)))(2.0)
+    np.testing.assert_allclose(g, np.sum(np.sin(np.asarray(x)) ** 2), rtol=1e-12)

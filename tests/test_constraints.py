@@ -596,3 +596,131 @@ def test_slider_crank_motion_matches_closed_form():
     # without its driver (the last row) the mechanism keeps one degree of freedom
     free = jaxmb.Constraints(lambda q, t, p: SYSTEMS["slider_crank"].fn(q, t, p)[:8])
     assert tuple(jaxmb.degrees_of_freedom(free, q, t, p)) == (1, 8, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# cons.batched: one term over a batch of states, compiled and tuned by jaxmb
+
+
+def _shared(case, i=0):
+    """The params of state i, shared by the batch (batched terms take shared params), and the
+    same params broadcast to the batch for the sympy reference."""
+    if case.params is None:
+        return None, None
+    one = jax.tree_util.tree_map(lambda x: np.asarray(x)[i], case.params)
+    return one, jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (_BATCH,) + x.shape), one)
+
+
+@pytest.mark.parametrize("term", TERMS)
+def test_batched_term_matches_sympy(case, term):
+    cons = jaxmb.Constraints(case.system.fn)
+    p, p_batch = _shared(case)
+    f = cons.batched(term)
+    got = f(*_args(term, case.q, case.qd, case.qdd, case.t, p))
+    want = case.ref(term, case.q, case.qd, case.qdd, case.t, p_batch)
+    assert_close(got, want)
+    # one time for every state: a scalar t, broadcast
+    got = f(*_args(term, case.q, case.qd, case.qdd, 0.7, p))
+    want = case.ref(term, case.q, case.qd, case.qdd, np.full(_BATCH, 0.7), p_batch)
+    assert_close(got, want)
+
+
+@pytest.mark.parametrize("term", TERMS)
+def test_batched_term_on_columns_matches_sympy(tcase, term):
+    """batch_axis=-1: states as columns (n, B) in, the batch as the last axis out."""
+    case = tcase
+    cons = jaxmb.Constraints(case.system.fn)
+    p, p_batch = _shared(case)
+    f = cons.batched(term, batch_axis=-1)
+    cols = [np.ascontiguousarray(x.T) for x in (case.q, case.qd, case.qdd)]
+    got = np.moveaxis(np.asarray(f(*_args(term, *cols, case.t, p))), -1, 0)
+    assert_close(got, case.ref(term, case.q, case.qd, case.qdd, case.t, p_batch))
+
+
+def test_batched_records_one_tuned_choice_per_signature():
+    case = _make_case("slider_crank")
+    fn = case.system.fn
+    cons = jaxmb.Constraints(lambda q, t, p: fn(q, t, p))  # a function no other test used
+    f = cons.batched("acceleration_rhs")
+    # equal Constraints (the same function) share one BatchedTerm: its compiles and choices
+    assert f is jaxmb.Constraints(cons.fn).batched("acceleration_rhs")
+    p, _ = _shared(case)
+    f(case.q, case.qd, case.t, p)
+    f(case.q, case.qd, case.t, p)
+    f(case.q[:64], case.qd[:64], case.t[:64], p)
+    assert len(f.choices) == 2
+    for sig, choice in f.choices.items():
+        times = f.timings.get(sig)
+        if times is not None:  # more than one variant on this jaxlib: both were timed
+            assert choice == min(times, key=times.get)
+            assert all(np.isfinite(v) and v > 0 for v in times.values())
+
+
+def test_batched_with_xla_defaults_times_nothing(monkeypatch):
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
+    case = _make_case("rheonomic")
+    # a fresh function object: its own BatchedTerm and choices
+    cons = jaxmb.Constraints(lambda q, t, p: case.system.fn(q, t, p))
+    f = cons.batched("C_dot")
+    p, p_batch = _shared(case)
+    assert_close(f(case.q, case.qd, case.t, p),
+                 case.ref("C_dot", case.q, case.qd, case.qdd, case.t, p_batch))
+    assert list(f.choices.values()) == ["default"] and not f.timings
+
+
+def test_batched_under_jit_vmap_and_grad():
+    case = _make_case("rheonomic")
+    cons = jaxmb.Constraints(case.system.fn)
+    f = cons.batched("acceleration_rhs")
+    p, p_batch = _shared(case)
+    want = case.ref("acceleration_rhs", case.q, case.qd, case.qdd, case.t, p_batch)
+    assert_close(jax.jit(f)(case.q, case.qd, case.t, p), want)
+    # vmap over two halves of the batch: q of shape (2, B/2, n) outside, (B/2, n) inside
+    halves = [x.reshape((2, _BATCH // 2) + x.shape[1:]) for x in (case.q, case.qd, case.t)]
+    got = jax.vmap(f, in_axes=(0, 0, 0, None))(*halves, p)
+    assert_close(np.asarray(got).reshape(want.shape), want)
+    # grad with respect to the shared params, against central differences
+    w = np.random.default_rng(2).normal(size=want.shape)
+
+    def loss(params):
+        return jnp.sum(w * f(case.q, case.qd, case.t, params))
+
+    got = jax.grad(loss)(p)
+    fd = _fd_grad(jax.jit(loss), p)
+    for g, d in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(fd), strict=True):
+        np.testing.assert_allclose(g, d, rtol=_FD_RTOL, atol=_FD_RTOL * max(1.0, np.max(np.abs(d))))
+
+
+def test_batched_float32_follows_q():
+    case = _make_case("slider_crank")
+    cons = jaxmb.Constraints(case.system.fn)
+    p, p_batch = _shared(case)
+    p32 = jax.tree_util.tree_map(lambda x: np.float32(x), p)
+    got = cons.batched("acceleration_rhs")(case.q.astype(np.float32),
+                                           case.qd.astype(np.float32), case.t, p32)
+    assert got.dtype == jnp.float32
+    want = case.ref("acceleration_rhs", case.q, case.qd, case.qdd, case.t, p_batch)
+    assert_close(got, want, rtol=1e-4)
+
+
+def test_batched_errors():
+    case = _make_case("slider_crank")
+    cons = jaxmb.Constraints(case.system.fn)
+    p, _ = _shared(case)
+    f = cons.batched("acceleration_rhs")
+    with pytest.raises(ValueError, match=r"unknown term 'gamma'"):
+        cons.batched("gamma")
+    with pytest.raises(ValueError, match=r"batch_axis must be 0 .* or -1"):
+        cons.batched("C", batch_axis=2)
+    with pytest.raises(ValueError, match=r"t must be a scalar or have shape \(128,\)"):
+        cons.batched("C", batch_axis=-1)(case.q.T, case.t[:9], p)
+    with pytest.raises(ValueError, match=r"q must have shape \(B, n\).*got shape \(9,\)"):
+        f(case.q[0], case.qd[0], 0.0, p)
+    with pytest.raises(ValueError, match=r"q_dot must have the shape of q"):
+        f(case.q, case.qd[:5], 0.0, p)
+    with pytest.raises(ValueError, match=r"t must be a scalar or have shape \(128,\)"):
+        f(case.q, case.qd, case.t[:5], p)
+    with pytest.raises(TypeError, match=r"batched acceleration_rhs: missing a required"):
+        f(case.q)
+    with pytest.raises(TypeError, match=r"q_dot must be a real floating-point array"):
+        f(case.q, np.full(case.q.shape, "x"), 0.0, p)
