@@ -700,7 +700,7 @@ def test_batched_float32_follows_q():
                                            case.qd.astype(np.float32), case.t, p32)
     assert got.dtype == jnp.float32
     want = case.ref("acceleration_rhs", case.q, case.qd, case.qdd, case.t, p_batch)
-    assert_close(got, want, rtol=1e-4)
+    assert_close(got, want, rtol=_F32_RTOL)
 
 
 def test_batched_errors():
