@@ -17,6 +17,11 @@ Three ways to solve J dq = -r, chosen by shape (see ``choose_solver``):
            written for a whole chunk at once (:func:`band_newton_steps`), not for one lane,
            on the band rows of C_q, which the kernel gets from w + 1 jvps (:func:`band_seeds`)
            and checks (:func:`band_check`).
+``btf``    block substitution for a square system whose structural sparsity pattern (read from
+           the program of C, :mod:`jaxmb._sparsity`) orders block lower triangular with small
+           diagonal blocks (:func:`btf_structure`), as a planar slider-crank's does (blocks of 1
+           and 2): each block is eliminated with partial pivoting, unrolled, on C_q's entries
+           as vectors over a chunk (:func:`btf_newton_steps`).
 
 Square systems are first scaled so that every row and then every column has unit max-norm;
 the singularity test is then a plain pivot threshold ``n * eps`` that does not depend on the
@@ -529,3 +534,233 @@ def band_newton_steps(G, r, band: Band, row_max=None, finite=None):
     x = jnp.moveaxis(_band_back_substitute(U, y), 0, -1) * col_scale  # (B, n), permuted order
     dq = x[:, _positions(band.cols)]
     return jnp.where(singular[:, None], jnp.zeros_like(dq), dq), singular
+
+
+# --------------------------------------------------------------------------------------------
+# block triangular form: a square C_q whose rows and columns can be ordered block lower
+# triangular, from its structural pattern (jaxmb._sparsity)
+
+
+class Blocks(NamedTuple):
+    """Block lower triangular structure of a square C_q (static, hashable).
+
+    ``blocks``: ((rows, cols), ...) in solving order: the rows of a block have no entry in the
+    columns of a later block. ``pattern``: per row, the columns of its possible nonzeros.
+    """
+
+    blocks: tuple
+    pattern: tuple
+
+    @property
+    def n(self) -> int:
+        return len(self.pattern)
+
+    @property
+    def largest(self) -> int:
+        return max(len(cols) for _, cols in self.blocks)
+
+
+BTF_MAX_BLOCK = 8  # a diagonal block is eliminated unrolled: k^3 / 3 vector operations
+
+
+def _perfect_matching(P):
+    """For a square boolean P: match[j] = a row i with P[i, j], each row used once, or None
+    when there is none (P structurally singular). Augmenting paths (Kuhn's algorithm)."""
+    n = P.shape[0]
+    match = -np.ones(n, int)
+    adj = [np.flatnonzero(P[i]) for i in range(n)]
+
+    def augment(i, seen):
+        stack, path = [(i, iter(adj[i]))], []
+        while stack:
+            row, cols = stack[-1]
+            for j in cols:
+                if seen[j]:
+                    continue
+                seen[j] = True
+                path.append((row, j))
+                if match[j] < 0:
+                    for r_, c_ in path:  # flip the alternating path
+                        match[c_] = r_
+                    return True
+                stack.append((int(match[j]), iter(adj[match[j]])))
+                break
+            else:
+                stack.pop()
+                if path:
+                    path.pop()
+        return False
+
+    for i in range(n):
+        if not augment(i, np.zeros(n, bool)):
+            return None
+    return match
+
+
+def _strong_components(succ):
+    """Strongly connected components of a directed graph (successor lists), each listed after
+    every component it reaches (Tarjan's algorithm, iterative)."""
+    n = len(succ)
+    index, low = -np.ones(n, int), np.zeros(n, int)
+    on_stack = np.zeros(n, bool)
+    stack, out, counter = [], [], 0
+    for root in range(n):
+        if index[root] >= 0:
+            continue
+        work = [(root, 0)]
+        while work:
+            v, k = work.pop()
+            if k == 0:
+                index[v] = low[v] = counter
+                counter += 1
+                stack.append(v)
+                on_stack[v] = True
+            if k < len(succ[v]):
+                work.append((v, k + 1))
+                w = succ[v][k]
+                if index[w] < 0:
+                    work.append((w, 0))
+                elif on_stack[w]:
+                    low[v] = min(low[v], index[w])
+                continue
+            for w in succ[v]:
+                if on_stack[w]:
+                    low[v] = min(low[v], low[w])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack[w] = False
+                    comp.append(w)
+                    if w == v:
+                        break
+                out.append(sorted(comp))
+    return out
+
+
+def btf_structure(pattern) -> Blocks | None:
+    """The block lower triangular form of a square sparsity ``pattern``, or None (not square,
+    or structurally singular: no order of rows and columns puts a nonzero on the diagonal).
+
+    A perfect matching gives each column the row that determines it; the strongly connected
+    components of "column j needs column k" (j's row has an entry in column k) are the diagonal
+    blocks, in an order in which each block needs only earlier ones (Duff and Reid's method, the
+    one sparse direct solvers such as KLU use).
+    """
+    P = np.asarray(pattern, bool)
+    if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
+        return None
+    match = _perfect_matching(P)
+    if match is None:
+        return None
+    n = P.shape[0]
+    rows_nz = [tuple(int(k) for k in np.flatnonzero(P[i])) for i in range(n)]
+    succ = [[k for k in rows_nz[match[j]] if k != j] for j in range(n)]
+    blocks = tuple((tuple(int(match[j]) for j in comp), tuple(int(j) for j in comp))
+                   for comp in _strong_components(succ))
+    return Blocks(blocks, tuple(rows_nz))
+
+
+def btf_pays(blocks: Blocks | None) -> bool:
+    """Whether block substitution beats one dense LU: more than one diagonal block, none larger
+    than BTF_MAX_BLOCK (the 21-coordinate spatial slider-crank has one of 10: dense)."""
+    return blocks is not None and len(blocks.blocks) > 1 and blocks.largest <= BTF_MAX_BLOCK
+
+
+def _eliminate_block(A, b, threshold):
+    """Solve the k x k system A x = b, A and b lists of (lanes,) vectors, by unrolled
+    elimination with partial pivoting (row swaps by selects): (x, a pivot at most
+    ``threshold``)."""
+    k = len(b)
+    M = [list(A[i]) + [b[i]] for i in range(k)]
+    small = jnp.zeros(jnp.shape(b[0]), bool)
+    inverse = [None] * k
+    for c in range(k):
+        for i in range(c + 1, k):  # bring the largest |M[i][c]|, i >= c, to row c
+            swap = jnp.abs(M[i][c]) > jnp.abs(M[c][c])
+            for j in range(c, k + 1):
+                upper, lower = M[c][j], M[i][j]
+                M[c][j], M[i][j] = jnp.where(swap, lower, upper), jnp.where(swap, upper, lower)
+        piv = M[c][c]
+        small = small | ~(jnp.abs(piv) > threshold)
+        inverse[c] = 1.0 / jnp.where(piv != 0, piv, 1.0)
+        for i in range(c + 1, k):
+            factor = M[i][c] * inverse[c]
+            for j in range(c + 1, k + 1):
+                M[i][j] = M[i][j] - factor * M[c][j]
+    x = [None] * k
+    for c in reversed(range(k)):
+        s = M[c][k]
+        for j in range(c + 1, k):
+            s = s - M[c][j] * x[j]
+        x[c] = s * inverse[c]
+    return x, small
+
+
+@functools.lru_cache(maxsize=64)
+def _btf_layout(blocks: Blocks):
+    """Static index arrays of a block structure: the pattern's entries in row order, and for
+    every row and every column the positions of its entries, padded with the index of an
+    appended zero entry."""
+    n = blocks.n
+    entries = [(i, k) for i in range(n) for k in blocks.pattern[i]]
+    pos = {ik: e for e, ik in enumerate(entries)}
+    pad = len(entries)
+
+    def padded(groups):
+        width = max(len(g) for g in groups)
+        return np.array([list(g) + [pad] * (width - len(g)) for g in groups], np.int32)
+
+    by_row = padded([[pos[i, k] for k in blocks.pattern[i]] for i in range(n)])
+    by_col = padded([[e for e, (_, k) in enumerate(entries) if k == c] for c in range(n)])
+    rows = np.array([i for i, _ in entries], np.int32)
+    cols = np.array([k for _, k in entries], np.int32)
+    return entries, pos, by_row, by_col, rows, cols
+
+
+def btf_newton_steps(J, r, blocks: Blocks):
+    """Newton steps for a chunk from C_q in block triangular form: (dq, singular, scale, finite).
+
+    ``J``: C_q with the lanes last, (n, n, B) (``vmap(jacfwd(f), out_axes=-1)``); only the
+    entries of ``blocks.pattern`` are read, which is exact because that pattern is structural
+    (:mod:`jaxmb._sparsity`). ``r``: (B, n).
+
+    The same contract as :func:`newton_step` and the dense pass's norms: rows, then columns
+    scaled to unit max-norm; ``scale`` = ||C_q||_inf and ``finite`` from the same entries; a
+    non-finite lane or a pivot of a diagonal block at most ``n * eps`` is singular, and its step
+    is zero. Blocks are solved in order, each after subtracting the columns of earlier blocks;
+    within a block, partial pivoting. The scaling works on all entries at once ((entries, B)
+    arrays, static gathers), the substitution entry by entry.
+    """
+    n = blocks.n
+    entries, pos, by_row, by_col, rows, cols = _btf_layout(blocks)
+    E = J[rows, cols]  # (entries, B)
+    zero = jnp.zeros((1,) + E.shape[1:], E.dtype)
+    absE = jnp.concatenate([jnp.abs(E), zero])
+    row_sum, row_max = row_norms(absE[by_row])  # (n, B) each
+    finite = jnp.all(jnp.isfinite(row_sum), axis=0)
+    scale = jnp.max(row_sum, axis=0)
+    row = _safe_reciprocal(row_max)
+    scaled = absE * jnp.concatenate([row[rows], zero])
+    col = _safe_reciprocal(jnp.max(scaled[by_col], axis=1))
+    A = jnp.where(finite, E * row[rows] * col[cols], 0.0)
+    b = -r.T * row
+    threshold = n * jnp.finfo(J.dtype).eps
+    x = [None] * n
+    singular = ~finite
+    for block_rows, block_cols in blocks.blocks:
+        rhs = []
+        for i in block_rows:
+            s = b[i]
+            for k in blocks.pattern[i]:
+                if x[k] is not None:  # a column of an earlier block
+                    s = s - A[pos[i, k]] * x[k]
+            rhs.append(s)
+        sub = [[A[pos[i, c]] if (i, c) in pos else jnp.zeros_like(scale) for c in block_cols]
+               for i in block_rows]
+        y, small = _eliminate_block(sub, rhs, threshold)
+        singular = singular | small
+        for k, c in enumerate(block_cols):
+            x[c] = y[k]
+    dq = (jnp.stack(x) * col).T
+    return jnp.where(singular[:, None], jnp.zeros_like(dq), dq), singular, scale, finite

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import _linalg
 from ._compile import is_traced, kernel_jit
+from ._sparsity import jacobian_pattern
 from .constraints import Constraints, as_constraints
 
 __all__ = ["Status", "Solution", "solve", "solve_batch", "unique_solutions", "default_tolerances"]
@@ -125,10 +126,11 @@ class _Config(NamedTuple):
 
     max_iter: int
     damped: bool
-    solver: str  # "gauss" | "lu" | "band" | "lstsq", see jaxmb._linalg
+    solver: str  # "gauss" | "lu" | "band" | "btf" | "lstsq", see jaxmb._linalg
     jacobian_every: int  # 1: Newton; k > 1: reuse C_q and its factors for k steps
     per_matrix: bool = False  # one LAPACK call per lane (see _linalg.svd_lanes): sharded CPU runs
     band: Any = None  # _linalg.Band of C_q for solver "band"
+    blocks: Any = None  # _linalg.Blocks of C_q for solver "btf"
 
 
 class _State(NamedTuple):
@@ -306,6 +308,11 @@ def _run_lanes(cons: Constraints, cfg: _Config, state: _State, t, params, atol, 
     def newton_steps(q, r, active):
         """Fresh C_q at every lane and the full Newton step from it (``active``: the lanes
         still running, whose C_q decides whether a structured pass is exact)."""
+        if cfg.solver == "btf":
+            # C_q batch-last, (n, n, B): each entry one contiguous vector over the lanes
+            J = jax.vmap(jax.jacfwd(f), out_axes=-1)(q)
+            dq, singular, scale, j_finite = _linalg.btf_newton_steps(J, r, cfg.blocks)
+            return dq, singular, scale, j_finite, tolerances(scale, q)
         if cfg.solver == "band":
             G, scale, j_finite, row_max, inside = _band_jacobians(f, cfg.band, q)
 
@@ -505,7 +512,7 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
     m = _num_constraints(cons, q, t, params) if m is None else m
     if linear_solver == "auto":
         solver = _linalg.choose_solver(m, n)
-    elif linear_solver in ("gauss", "lu", "band"):
+    elif linear_solver in ("gauss", "lu", "band", "btf"):
         if m != n:
             raise ValueError(f"linear_solver={linear_solver!r} needs a square system, got m={m} "
                              f"equations for n={n} coordinates: use 'auto' or 'lstsq'")
@@ -513,8 +520,8 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
     elif linear_solver == "lstsq":
         solver = "lstsq"
     else:
-        raise ValueError(f"linear_solver must be 'auto', 'gauss', 'lu', 'band' or 'lstsq', "
-                         f"got {linear_solver!r}")
+        raise ValueError(f"linear_solver must be 'auto', 'gauss', 'lu', 'band', 'btf' or "
+                         f"'lstsq', got {linear_solver!r}")
     if jacobian_every is None:
         jacobian_every = 1
     if (not isinstance(jacobian_every, (int, np.integer)) or isinstance(jacobian_every, bool)
@@ -522,9 +529,9 @@ def _config(cons, q, t, params, max_iter, damped, jacobian_every, linear_solver=
         raise ValueError(f"jacobian_every must be an int >= 1, got {jacobian_every!r}")
     if solver == "lstsq" and jacobian_every != 1:
         raise ValueError("jacobian_every > 1 (chord steps) needs a square system")
-    if solver == "band" and jacobian_every != 1:
-        raise ValueError("linear_solver='band' takes full Newton steps only: chord steps "
-                         "(jacobian_every > 1) keep dense LU factors; use 'lu' or 'auto'")
+    if solver in ("band", "btf") and jacobian_every != 1:
+        raise ValueError(f"linear_solver={solver!r} takes full Newton steps only: chord steps "
+                         f"(jacobian_every > 1) keep dense LU factors; use 'lu' or 'auto'")
     return _Config(max_iter, bool(damped), solver, int(jacobian_every))
 
 
@@ -552,10 +559,26 @@ def _sparsity(cons, q0s, t, params):
     return np.any((J != 0) | ~np.isfinite(J), axis=0)
 
 
+def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
+    """``cfg`` with block substitution when C_q's structural pattern (read from the program of
+    C: shapes only, so ``q``, ``t`` and ``params`` may be traced) orders block triangular with
+    small blocks (``"auto"``), or with any block structure (``"btf"``; dense LU when there is
+    none). Otherwise ``cfg`` unchanged."""
+    wanted = linear_solver == "btf" or (linear_solver == "auto" and cfg.solver == "lu")
+    if not wanted or cfg.jacobian_every != 1:
+        return cfg
+    pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
+    blocks = _linalg.btf_structure(pattern)
+    if blocks is None or (linear_solver == "auto" and not _linalg.btf_pays(blocks)):
+        return cfg._replace(solver="lu")
+    return cfg._replace(solver="btf", blocks=blocks)
+
+
 def _with_band(cons, cfg: _Config, q0s, t, params, linear_solver):
     """``cfg`` with the banded LU when C_q has a band that pays (``"auto"``) or any band
     (``"band"``); otherwise the dense LU. ``q0s`` are the guesses, a host array."""
-    if cfg.solver not in ("lu", "band") or cfg.jacobian_every != 1 or linear_solver == "lu":
+    if (cfg.solver not in ("lu", "band") or cfg.jacobian_every != 1
+            or linear_solver not in ("auto", "band")):
         return cfg
     if linear_solver == "auto" and q0s.shape[-1] < _linalg.BAND_MIN_N:
         return cfg
@@ -595,6 +618,8 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter:
     t = _time_array(t, q0.dtype)
     atol, rtol = _check_tolerances(atol, rtol)
     cfg = _config(cons, q0, t, params, max_iter, damped, jacobian_every, linear_solver)
+    if linear_solver == "btf":
+        cfg = _with_blocks(cons, cfg, q0, t, params, linear_solver)
     if cfg.solver == "band":
         # the band is read from C_q's sparsity at q0, which needs concrete values
         cfg = cfg._replace(solver="lu") if is_traced(q0, t, params) else \
@@ -667,6 +692,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
         cfg = _config(cons, q0s[0], t, params, max_iter, damped, jacobian_every,
                       linear_solver)
         cfg = cfg._replace(solver="lu") if cfg.solver == "band" else cfg  # no pattern to read
+        cfg = _with_blocks(cons, cfg, q0s[0], t, params, linear_solver)  # structural: works
         return _solve_vmap_jit(cons, cfg, q0s, t, params, atol, rtol)
 
     q0s = np.asarray(q0s)
@@ -684,7 +710,11 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     m = _num_constraints(cons, jnp.zeros(n, dtype), t, params)
     cfg = _config(cons, jnp.zeros(n, dtype), t, params, max_iter, damped, jacobian_every,
                   linear_solver, m=m)
+    # chains: banded steps (C_q from w + 1 jvps) beat block substitution (all n jvps), 2x on
+    # the 90-coordinate loop; elsewhere block substitution where it pays
     cfg = _with_band(cons, cfg, q0s, t, params, linear_solver)
+    if cfg.solver != "band":
+        cfg = _with_blocks(cons, cfg, jnp.zeros(n, dtype), t, params, linear_solver)
     if chunk_size is None:
         chunk_size = _chunk_size(m, n, dtype.itemsize, memory_budget or _DEFAULT_MEMORY,
                                  cfg.band)

@@ -1,0 +1,210 @@
+"""Which entries of C_q can be nonzero, read from the program of C itself (no evaluation at q).
+
+``jacobian_pattern(f, q, t, params)`` traces ``f`` to a jaxpr on abstract arguments and pushes
+through it, for every intermediate value, the set of coordinates q_j it depends on (a boolean
+array of the value's shape plus one axis of length n). The result is a superset of the nonzeros
+of C_q at every q, t and params, because each rule below only ever adds dependencies:
+
+- elementwise operations: an output element depends on the same elements of its operands;
+- data movement (slices, reshapes, concatenation, stacking, transposes, gathers and dynamic
+  slices whose indices are constants): the dependency sets move with the data; the primitive
+  itself is applied to them, one coordinate at a time;
+- reductions and cumulative reductions: the union over the reduced elements;
+- ``dot_general``: an output depends on the entries of both operands it sums, with a constant
+  operand's zeros respected;
+- ``select_n``: the union of its cases (the predicate has no derivative);
+- nested jaxprs (``pjit``, ``closed_call``, ``remat``) are followed; ``cond`` takes the union of
+  its branches;
+- anything else (loops, custom derivative rules, unknown primitives): every output element
+  depends on everything any operand depends on.
+
+Values computed from constants alone are evaluated (so gather indices built from a constant
+array are known). The pattern is structural: it does not depend on the values of q, so it holds
+for every guess of a batch and under any transformation, and nothing needs checking at run time.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.extend.core as jcore
+import numpy as np
+
+__all__ = ["jacobian_pattern"]
+
+_ELEMENTWISE = frozenset("""
+    abs acos acosh add asin asinh atan atan2 atanh cbrt ceil clamp conj convert_element_type copy
+    copy_p cos cosh digamma div erf erf_inv erfc exp exp2 expm1 floor imag integer_pow is_finite
+    lgamma log log1p logistic max min mul neg nextafter pow real reduce_precision rem round
+    rsqrt sign sin sinh sqrt square sub tan tanh
+""".split())
+# primitives that move or copy data: applied to the dependency sets themselves; the operands
+# listed are the ones whose values only select (indices), which must be known constants
+_MOVES = {"slice": (), "squeeze": (), "reshape": (), "broadcast_in_dim": (), "concatenate": (),
+          "stack": (), "transpose": (), "rev": (), "pad": (), "expand_dims": (),
+          "gather": (1,), "dynamic_slice": "rest", "dynamic_update_slice": "from2"}
+_REDUCTIONS = frozenset(["reduce_sum", "reduce_max", "reduce_min", "reduce_prod"])
+_CUMULATIVE = frozenset(["cumsum", "cumprod", "cummax", "cummin", "cumlogsumexp"])
+_CALLS = {"pjit": "jaxpr", "closed_call": "call_jaxpr", "remat": "jaxpr", "checkpoint": "jaxpr"}
+
+
+def _inexact(aval) -> bool:
+    return np.issubdtype(np.dtype(aval.dtype), np.inexact)
+
+
+def _zeros(aval, n):
+    return np.zeros(tuple(aval.shape) + (n,), bool)
+
+
+def _everything(in_deps, out_avals, n):
+    """The conservative rule: every output element depends on all that any input does."""
+    union = np.zeros((n,), bool)
+    for d in in_deps:
+        union |= d.reshape(-1, n).any(axis=0)
+    return [np.broadcast_to(union, tuple(a.shape) + (n,)).copy() if _inexact(a)
+            else _zeros(a, n) for a in out_avals]
+
+
+def _selector_operands(name, count):
+    spec = _MOVES[name]
+    if spec == "rest":
+        return tuple(range(1, count))
+    if spec == "from2":
+        return tuple(range(2, count))
+    return spec
+
+
+def _moved(eqn, vals, deps, n):
+    """Deps of a data-movement primitive: the primitive applied to the dependency sets (as
+    float32, one coordinate at a time); None when a selector operand is not a known constant."""
+    selectors = _selector_operands(eqn.primitive.name, len(deps))
+    if any(vals[i] is None for i in selectors):
+        return None
+    data = [i for i in range(len(deps)) if i not in selectors]
+    params = eqn.primitive.get_bind_params(eqn.params)
+
+    def apply(*ds):
+        args = list(vals)
+        for i, d in zip(data, ds, strict=True):
+            args[i] = d
+        return eqn.primitive.bind(*args, **params)
+
+    ds = [np.asarray(deps[i], np.float32) for i in data]
+    # operands of another dtype (an index operand of dynamic_update_slice) keep their values
+    out = jax.vmap(apply, in_axes=-1, out_axes=-1)(*ds)
+    return [np.asarray(out) > 0]
+
+
+def _dot(eqn, vals, deps, n):
+    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
+    lhs_aval, rhs_aval = (v.aval for v in eqn.invars)
+    # a constant operand's structure: its nonzeros; an unknown one: all ones
+    ones = [np.ones(a.shape, np.float32) if v is None else (np.asarray(v) != 0).astype(np.float32)
+            for a, v in zip((lhs_aval, rhs_aval), vals, strict=True)]
+    dn = ((tuple(lc), tuple(rc)), (tuple(lb), tuple(rb)))
+
+    def dot(x, y):
+        return jax.lax.dot_general(x, y, dn, preferred_element_type=np.float32)
+
+    dl = jax.vmap(dot, in_axes=(-1, None), out_axes=-1)(np.asarray(deps[0], np.float32), ones[1])
+    dr = jax.vmap(dot, in_axes=(None, -1), out_axes=-1)(ones[0], np.asarray(deps[1], np.float32))
+    return [(np.asarray(dl) > 0) | (np.asarray(dr) > 0)]
+
+
+def _cumulative(eqn, dep, n):
+    axis, reverse = eqn.params["axis"], eqn.params.get("reverse", False)
+    d = np.flip(dep, axis) if reverse else dep
+    d = np.logical_or.accumulate(d, axis=axis)
+    return np.flip(d, axis) if reverse else d
+
+
+def _eqn_deps(eqn, vals, deps, n):
+    """Dependency sets of the outputs of one equation (a list, one per output)."""
+    name = eqn.primitive.name
+    outs = [v.aval for v in eqn.outvars]
+    if not any(_inexact(a) for a in outs):
+        return [_zeros(a, n) for a in outs]
+    if name in _ELEMENTWISE or name == "select_n":
+        ops = deps[1:] if name == "select_n" else deps
+        shape = tuple(outs[0].shape) + (n,)
+        acc = np.zeros(shape, bool)
+        for d in ops:
+            acc |= np.broadcast_to(d, shape) if d.shape == shape else d.reshape(-1, n).any(0)
+        return [acc]
+    if name in _MOVES:
+        moved = _moved(eqn, vals, deps, n)
+        if moved is not None:
+            return moved
+    elif name in _REDUCTIONS:
+        return [deps[0].any(axis=tuple(eqn.params["axes"]))]
+    elif name in _CUMULATIVE:
+        return [_cumulative(eqn, deps[0], n)]
+    elif name == "dot_general":
+        return _dot(eqn, vals, deps, n)
+    elif name in _CALLS and _CALLS[name] in eqn.params:
+        sub = eqn.params[_CALLS[name]]
+        jaxpr, consts = (sub.jaxpr, sub.consts) if hasattr(sub, "consts") else (sub, ())
+        return _jaxpr_deps(jaxpr, consts, vals, deps, n)[1]
+    elif name == "cond":
+        acc = None
+        for branch in eqn.params["branches"]:
+            got = _jaxpr_deps(branch.jaxpr, branch.consts, vals[1:], deps[1:], n)[1]
+            acc = got if acc is None else [a | b for a, b in zip(acc, got, strict=True)]
+        return acc
+    return _everything(deps, outs, n)
+
+
+def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
+    """(values, dependency sets) of a jaxpr's outputs; a value is None unless it follows from
+    constants alone."""
+    env = {}
+
+    def read(v):
+        if isinstance(v, jcore.Literal):
+            return v.val, _zeros(v.aval, n)
+        return env[v]
+
+    for v, c in zip(jaxpr.constvars, consts, strict=True):
+        env[v] = (c, _zeros(v.aval, n))
+    for v, val, d in zip(jaxpr.invars, in_vals, in_deps, strict=True):
+        env[v] = (val, d)
+    for eqn in jaxpr.eqns:
+        vals, deps = zip(*map(read, eqn.invars), strict=True) if eqn.invars else ((), ())
+        vals, deps = list(vals), list(deps)
+        out_vals = [None] * len(eqn.outvars)
+        if (all(v is not None for v in vals) and not jcore.jaxprs_in_params(eqn.params)
+                and not eqn.effects):
+            # constant folding: only constants go in, so nothing depends on q
+            res = eqn.primitive.bind(*vals, **eqn.primitive.get_bind_params(eqn.params))
+            out_vals = list(res) if eqn.primitive.multiple_results else [res]
+            out_deps = [_zeros(v.aval, n) for v in eqn.outvars]
+        else:
+            out_deps = _eqn_deps(eqn, vals, deps, n)
+        for v, val, d in zip(eqn.outvars, out_vals, out_deps, strict=True):
+            if not isinstance(v, jcore.DropVar):
+                env[v] = (val, np.asarray(d, bool).reshape(tuple(v.aval.shape) + (n,)))
+    outs = [read(v) for v in jaxpr.outvars]
+    return [o[0] for o in outs], [o[1] for o in outs]
+
+
+def jacobian_pattern(f, q, *args):
+    """(m, n) bool: the entries of df/dq that can be nonzero, for f(q, *args) -> (m,) with q of
+    shape (n,). Only shapes and dtypes of q and args are used (they may be tracers or
+    ShapeDtypeStructs)."""
+
+    def struct(x):
+        return jax.ShapeDtypeStruct(np.shape(x), jax.numpy.result_type(x))
+
+    q_s = struct(q)
+    args_s = jax.tree_util.tree_map(struct, args)
+    closed = jax.make_jaxpr(f)(q_s, *args_s)
+    n = q_s.shape[0]
+    flat_args = jax.tree_util.tree_leaves(args_s)
+    in_vals = [None] * (1 + len(flat_args))
+    in_deps = [np.eye(n, dtype=bool)] + [np.zeros(tuple(a.shape) + (n,), bool)
+                                          for a in flat_args]
+    # the rules run small jax operations on concrete arrays: eagerly, also when called while a
+    # user's jit is tracing (they must not be staged into it)
+    with jax.ensure_compile_time_eval():
+        _, out = _jaxpr_deps(closed.jaxpr, closed.consts, in_vals, in_deps, n)
+    (pattern,) = out
+    return pattern.reshape(-1, n)
