@@ -13,7 +13,7 @@ of C_q at every q, t and params, because each rule below only ever adds dependen
 - ``dot_general``: an output depends on the entries of both operands it sums, with a constant
   operand's zeros respected;
 - ``select_n``: the union of its cases (the predicate has no derivative);
-- nested jaxprs (``pjit``, ``closed_call``, ``remat``) are followed; ``cond`` takes the union of
+- nested jaxprs (``jit``, ``closed_call``, ``remat``) are followed; ``cond`` takes the union of
   its branches;
 - anything else (loops, custom derivative rules, unknown primitives): every output element
   depends on everything any operand depends on.
@@ -44,7 +44,8 @@ _MOVES = {"slice": (), "squeeze": (), "reshape": (), "broadcast_in_dim": (), "co
           "gather": (1,), "dynamic_slice": "rest", "dynamic_update_slice": "from2"}
 _REDUCTIONS = frozenset(["reduce_sum", "reduce_max", "reduce_min", "reduce_prod"])
 _CUMULATIVE = frozenset(["cumsum", "cumprod", "cummax", "cummin", "cumlogsumexp"])
-_CALLS = {"pjit": "jaxpr", "closed_call": "call_jaxpr", "remat": "jaxpr", "checkpoint": "jaxpr"}
+_CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "remat": "jaxpr",
+          "checkpoint": "jaxpr"}
 
 
 def _inexact(aval) -> bool:
@@ -128,7 +129,7 @@ def _eqn_deps(eqn, vals, deps, n):
         shape = tuple(outs[0].shape) + (n,)
         acc = np.zeros(shape, bool)
         for d in ops:
-            acc |= np.broadcast_to(d, shape) if d.shape == shape else d.reshape(-1, n).any(0)
+            acc |= np.broadcast_to(d, shape)  # size-1 axes and scalars broadcast
         return [acc]
     if name in _MOVES:
         moved = _moved(eqn, vals, deps, n)
@@ -171,7 +172,7 @@ def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
         vals, deps = zip(*map(read, eqn.invars), strict=True) if eqn.invars else ((), ())
         vals, deps = list(vals), list(deps)
         out_vals = [None] * len(eqn.outvars)
-        if (all(v is not None for v in vals) and not jcore.jaxprs_in_params(eqn.params)
+        if (all(v is not None for v in vals) and not any(jcore.jaxprs_in_params(eqn.params))
                 and not eqn.effects):
             # constant folding: only constants go in, so nothing depends on q
             res = eqn.primitive.bind(*vals, **eqn.primitive.get_bind_params(eqn.params))

@@ -562,14 +562,15 @@ def _sparsity(cons, q0s, t, params):
 def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
     """``cfg`` with block substitution when C_q's structural pattern (read from the program of
     C: shapes only, so ``q``, ``t`` and ``params`` may be traced) orders block triangular with
-    small blocks (``"auto"``), or with any block structure (``"btf"``; dense LU when there is
-    none). Otherwise ``cfg`` unchanged."""
+    more than one block, none larger than ``BTF_MAX_BLOCK`` (``"auto"``), or with no block
+    larger than that (``"btf"``); dense LU otherwise. Other solvers: ``cfg`` unchanged."""
     wanted = linear_solver == "btf" or (linear_solver == "auto" and cfg.solver == "lu")
     if not wanted or cfg.jacobian_every != 1:
         return cfg
     pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
     blocks = _linalg.btf_structure(pattern)
-    if blocks is None or (linear_solver == "auto" and not _linalg.btf_pays(blocks)):
+    too_big = blocks is None or blocks.largest > _linalg.BTF_MAX_BLOCK  # unrolled: compile time
+    if too_big or (linear_solver == "auto" and not _linalg.btf_pays(blocks)):
         return cfg._replace(solver="lu")
     return cfg._replace(solver="btf", blocks=blocks)
 
