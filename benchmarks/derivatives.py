@@ -308,7 +308,7 @@ def _header():
     return (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'(B,n)':>8} {'(n,B)':>8} "
             f"{'jit(B,n)':>8} {'jit(n,B)':>8} {'sympy':>8} {'hessian':>10} | "
             f"{'sympy/jaxmb':>11} {'sympy/jit':>9} {'hessian/jaxmb':>13} | "
-            f"{'variants':<16} {'compile':>7} {'max rel diff':>12}")
+            f"{'variants':<16} {'compile':>7} {'tuning':>7} {'max rel diff':>12}")
 
 
 def _ns(seconds, batch):
@@ -331,7 +331,7 @@ def _print_row(r):
           f"{_ns(r['sympy_s'], b)} {1e9 * r['hessian_s'] / b:9.1f}{star} | "
           f"{r['sympy_s'] / best:10.2f}x {r['sympy_s'] / jit_best:8.2f}x "
           f"{r['hessian_s'] / best:12.1f}x | {variants:<16} {r['jaxmb_compile_s']:6.2f}s "
-          f"{diff:12.1e}", flush=True)
+          f"{r['batched_first_call_s']:6.2f}s {diff:12.1e}", flush=True)
 
 
 _NOTES = """\
@@ -340,7 +340,8 @@ _NOTES = """\
 XLA:CPU's default and older loop emitters on the batch and keeps the faster, shown as
 "variants" (rows/columns). jit(B,n) and jit(n,B): jax.jit(jax.vmap(cons.acceleration_rhs)) as
 a user would write it. sympy/jaxmb and hessian/jaxmb are against the faster batched layout,
-sympy/jit against the faster jit layout; "compile" is jit(B,n)'s. hessian: jax.hessian
+sympy/jit against the faster jit layout; "compile" is jit(B,n)'s, "tuning" the first call of
+the batched (B,n) term (two compiles and the timing runs). hessian: jax.hessian
 materialised per state, in chunks of at most --hessian-mem-gb; * = timed on the first
 --hessian-max-states states only and scaled to the batch (its chunks are independent, so the
 time is linear in the number of states). max rel diff: largest difference of any peer from

@@ -604,12 +604,17 @@ _OPTIONS_DOC = """
       linear_solver: "auto" (default: unrolled elimination for square n <= 4, LU above, SVD
         least squares for non-square systems; :func:`solve_batch` takes banded LU steps for
         square n >= 16 when C_q is banded after reordering its rows and columns, as chains of
-        bodies are), or one of "gauss", "lu" (dense LU), "band", "lstsq". "band" reads the
-        sparsity of C_q at a few guesses and finds a row and column order that makes it
-        banded; each pass checks every running guess's C_q against that band (one extra jvp
-        along a random probe), and a pass where one leaves it takes dense LU steps instead.
-        With traced arguments (inside a user's jit, vmap or grad) there is no pattern to read,
-        and "band" takes dense LU steps. Full Newton steps only (``jacobian_every=1``)."""
+        bodies are, and otherwise block substitution when C_q's structural pattern orders
+        block triangular with blocks of at most 8, as small mechanisms' do), or one of
+        "gauss", "lu" (dense LU), "band", "btf", "lstsq". "band" reads the sparsity of C_q at
+        a few guesses and finds a row and column order that makes it banded; each pass checks
+        every running guess's C_q against that band (one extra jvp along a random probe), and
+        a pass where one leaves it takes dense LU steps instead. With traced arguments (inside
+        a user's jit, vmap or grad) there is no pattern to read, and "band" takes dense LU
+        steps. "btf" reads the pattern from the program of C (no values needed, so also under
+        transformations) and solves block by block, with partial pivoting inside each block;
+        dense LU when a block is larger than 8. "band" and "btf": full Newton steps only
+        (``jacobian_every=1``)."""
 
 
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,

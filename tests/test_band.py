@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _solve_helpers import assert_agrees_with_lu
 
 import jaxmb
 from jaxmb import Status, _linalg
@@ -174,16 +175,7 @@ def test_banded_solves_agree_with_dense_lu(n_links):
     t = 0.3
     band = jaxmb.solve_batch(chain.constraints, q0s, t, chain.params, linear_solver="band")
     dense = jaxmb.solve_batch(chain.constraints, q0s, t, chain.params, linear_solver="lu")
-    np.testing.assert_array_equal(np.asarray(band.status), np.asarray(dense.status))
-    assert int(band.status[5]) == Status.NONFINITE
-    ok = np.asarray(band.converged)
-    assert ok.mean() > 0.95
-    # same iterates to rounding, hence the same iteration counts on all but chaotic guesses
-    assert np.mean(np.asarray(band.iterations) == np.asarray(dense.iterations)) > 0.98
-    res = jax.vmap(lambda q: chain.constraints(q, t, chain.params))(band.q[ok])
-    assert float(jnp.max(jnp.abs(res))) < 1e-12
-    same = ok & (np.asarray(band.iterations) == np.asarray(dense.iterations))
-    np.testing.assert_allclose(np.asarray(band.q)[same], np.asarray(dense.q)[same], atol=1e-10)
+    assert_agrees_with_lu(chain.constraints, t, chain.params, band, dense, nonfinite=5)
 
 
 def test_single_solve_with_the_band_and_its_gradient():

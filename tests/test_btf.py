@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _solve_helpers import assert_agrees_with_lu
 
 import jaxmb
 from jaxmb import Status, _linalg
@@ -205,15 +206,7 @@ def test_block_solves_agree_with_dense_lu(name):
     t = 0.4
     btf = jaxmb.solve_batch(model.constraints, q0s, t, model.params)  # "auto"
     lu = jaxmb.solve_batch(model.constraints, q0s, t, model.params, linear_solver="lu")
-    np.testing.assert_array_equal(np.asarray(btf.status), np.asarray(lu.status))
-    assert int(btf.status[7]) == Status.NONFINITE
-    ok = np.asarray(btf.converged)
-    assert ok.mean() > 0.95
-    assert np.mean(np.asarray(btf.iterations) == np.asarray(lu.iterations)) > 0.98
-    res = jax.vmap(lambda q: model.constraints(q, t, model.params))(btf.q[ok])
-    assert float(jnp.max(jnp.abs(res))) < 1e-12
-    same = ok & (np.asarray(btf.iterations) == np.asarray(lu.iterations))
-    np.testing.assert_allclose(np.asarray(btf.q)[same], np.asarray(lu.q)[same], atol=1e-10)
+    assert_agrees_with_lu(model.constraints, t, model.params, btf, lu, nonfinite=7)
 
 
 def test_a_singular_configuration_is_reported_singular():
