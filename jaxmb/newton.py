@@ -559,6 +559,23 @@ def _sparsity(cons, q0s, t, params):
     return np.any((J != 0) | ~np.isfinite(J), axis=0)
 
 
+_BLOCKS_CACHE: dict = {}
+
+
+def _block_structure(cons, q, t, params):
+    """:func:`jaxmb._linalg.btf_structure` of C_q's structural pattern, cached per function and
+    per shapes and dtypes of the arguments (all the pattern depends on): reading it walks C's
+    jaxpr, 20 ms for the slider-crank and 190 ms for the spatial one."""
+    leaves, tree = jax.tree_util.tree_flatten((q, t, params))
+    key = (cons, tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
+    if key not in _BLOCKS_CACHE:
+        if len(_BLOCKS_CACHE) >= 256:
+            _BLOCKS_CACHE.clear()
+        pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
+        _BLOCKS_CACHE[key] = _linalg.btf_structure(pattern)
+    return _BLOCKS_CACHE[key]
+
+
 def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
     """``cfg`` with block substitution when C_q's structural pattern (read from the program of
     C: shapes only, so ``q``, ``t`` and ``params`` may be traced) orders block triangular with
@@ -567,8 +584,7 @@ def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
     wanted = linear_solver == "btf" or (linear_solver == "auto" and cfg.solver == "lu")
     if not wanted or cfg.jacobian_every != 1:
         return cfg
-    pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
-    blocks = _linalg.btf_structure(pattern)
+    blocks = _block_structure(cons, q, t, params)
     too_big = blocks is None or blocks.largest > _linalg.BTF_MAX_BLOCK  # unrolled: compile time
     if too_big or (linear_solver == "auto" and not _linalg.btf_pays(blocks)):
         return cfg._replace(solver="lu")
