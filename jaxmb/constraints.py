@@ -126,7 +126,8 @@ class Constraints:
     All methods take ``params=None``; when given, it is passed to ``fn`` as the third argument.
     Every method is a pure function of its array arguments and works under ``jax.jit``,
     ``jax.vmap`` (over ``q``, ``q_dot``, ``q_ddot``, ``t`` and ``params``) and ``jax.grad``.
-    Methods take one configuration; batch with ``jax.vmap``.
+    Methods take one configuration; batch with ``jax.vmap``, or with :meth:`batched`, which
+    compiles a term over a batch itself and picks XLA options by timing them.
 
     Terms (n coordinates, m constraints):
 
