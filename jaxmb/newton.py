@@ -579,14 +579,16 @@ def _block_structure(cons, q, t, params):
 def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
     """``cfg`` with block substitution when C_q's structural pattern (read from the program of
     C: shapes only, so ``q``, ``t`` and ``params`` may be traced) orders block triangular with
-    more than one block, none larger than ``BTF_MAX_BLOCK`` (``"auto"``), or with no block
-    larger than that (``"btf"``); dense LU otherwise. Other solvers: ``cfg`` unchanged."""
-    wanted = linear_solver == "btf" or (linear_solver == "auto" and cfg.solver == "lu")
-    if not wanted or cfg.jacobian_every != 1:
+    more than one block, none larger than ``BTF_MAX_BLOCK`` (``"auto"``, in place of dense LU
+    or unrolled elimination: task 4's two 1x1 blocks ran 1.25x faster than the elimination),
+    or with no block larger than that (``"btf"``; dense LU otherwise)."""
+    auto = linear_solver == "auto" and cfg.solver in ("lu", "gauss")
+    if not (auto or linear_solver == "btf") or cfg.jacobian_every != 1:
         return cfg
     blocks = _block_structure(cons, q, t, params)
-    too_big = blocks is None or blocks.largest > _linalg.BTF_MAX_BLOCK  # unrolled: compile time
-    if too_big or (linear_solver == "auto" and not _linalg.btf_pays(blocks)):
+    if auto:
+        return cfg._replace(solver="btf", blocks=blocks) if _linalg.btf_pays(blocks) else cfg
+    if blocks is None or blocks.largest > _linalg.BTF_MAX_BLOCK:  # unrolled: compile time
         return cfg._replace(solver="lu")
     return cfg._replace(solver="btf", blocks=blocks)
 
@@ -621,7 +623,7 @@ _OPTIONS_DOC = """
         least squares for non-square systems; :func:`solve_batch` takes banded LU steps for
         square n >= 16 when C_q is banded after reordering its rows and columns, as chains of
         bodies are, and otherwise block substitution when C_q's structural pattern orders
-        block triangular with blocks of at most 8, as small mechanisms' do), or one of
+        block triangular with several blocks of at most 8, as small mechanisms' do), or one of
         "gauss", "lu" (dense LU), "band", "btf", "lstsq". "band" reads the sparsity of C_q at
         a few guesses and finds a row and column order that makes it banded; each pass checks
         every running guess's C_q against that band (one extra jvp along a random probe), and

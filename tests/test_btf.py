@@ -188,16 +188,25 @@ def _config(model, solver="auto"):
     return cfg
 
 
+def _coupled_model():
+    def fn(q, t):
+        return jnp.stack([q[0] + q[1] ** 2 - 1.0, q[0] * q[1] - 0.2])
+
+    return jaxmb.models.Model(jaxmb.Constraints(fn), np.array([0.9, 0.3]), ("x", "y"), None)
+
+
 def test_auto_picks_block_substitution_where_it_pays():
     assert _config(jaxmb.models.slider_crank()).solver == "btf"
     assert _config(jaxmb.models.four_bar()).solver == "btf"
     assert _config(jaxmb.models.spatial_slider_crank()).solver == "lu"  # a block of 10
     assert _config(jaxmb.models.closed_chain(10)).solver == "band"  # chains: banded steps
-    assert _config(jaxmb.models.seed_task4()).solver == "gauss"  # n <= 4
+    assert _config(jaxmb.models.seed_task4()).solver == "btf"  # two 1x1 blocks
+    # n <= 4 and one block: unrolled elimination
+    assert _config(_coupled_model()).solver == "gauss"
     assert _config(jaxmb.models.slider_crank(), "lu").solver == "lu"
 
 
-@pytest.mark.parametrize("name", ["slider_crank", "four_bar"])
+@pytest.mark.parametrize("name", ["slider_crank", "four_bar", "seed_task4"])
 def test_block_solves_agree_with_dense_lu(name):
     model = getattr(jaxmb.models, name)()
     rng = np.random.default_rng(3)
