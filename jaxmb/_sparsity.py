@@ -6,9 +6,9 @@ array of the value's shape plus one axis of length n). The result is a superset 
 of C_q at every q, t and params, because each rule below only ever adds dependencies:
 
 - elementwise operations: an output element depends on the same elements of its operands;
-- data movement (slices, reshapes, concatenation, stacking, transposes, gathers and dynamic
-  slices whose indices are constants): the dependency sets move with the data; the primitive
-  itself is applied to them, one coordinate at a time;
+- data movement (slices, reshapes, concatenation, stacking, transposes, and gathers, dynamic
+  slices and scatters (``x.at[i].set``/``.add``) whose indices are constants): the dependency
+  sets move with the data; the primitive itself is applied to them, one coordinate at a time;
 - reductions and cumulative reductions: the union over the reduced elements;
 - ``dot_general``: an output depends on the entries of both operands it sums, with a constant
   operand's zeros respected;
@@ -41,7 +41,10 @@ _ELEMENTWISE = frozenset("""
 # listed are the ones whose values only select (indices), which must be known constants
 _MOVES = {"slice": (), "squeeze": (), "reshape": (), "broadcast_in_dim": (), "concatenate": (),
           "stack": (), "transpose": (), "rev": (), "pad": (), "expand_dims": (),
-          "gather": (1,), "dynamic_slice": "rest", "dynamic_update_slice": "from2"}
+          "gather": (1,), "dynamic_slice": "rest", "dynamic_update_slice": "from2",
+          # x.at[i].set(v) and .add(v): the written entries get v's dependencies (set) or both
+          # (add); scatter-mul, -min and -max are not linear in the sets, so not here
+          "scatter": (1,), "scatter-add": (1,)}
 _REDUCTIONS = frozenset(["reduce_sum", "reduce_max", "reduce_min", "reduce_prod"])
 _CUMULATIVE = frozenset(["cumsum", "cumprod", "cummax", "cummin", "cumlogsumexp"])
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "remat": "jaxpr",
@@ -50,6 +53,11 @@ _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "remat":
 
 def _inexact(aval) -> bool:
     return np.issubdtype(np.dtype(aval.dtype), np.inexact)
+
+
+def _float_dtype(aval):
+    dtype = np.dtype(aval.dtype)
+    return dtype if np.issubdtype(dtype, np.floating) else np.float32
 
 
 def _zeros(aval, n):
@@ -89,8 +97,8 @@ def _moved(eqn, vals, deps, n):
             args[i] = d
         return eqn.primitive.bind(*args, **params)
 
-    ds = [np.asarray(deps[i], np.float32) for i in data]
-    # operands of another dtype (an index operand of dynamic_update_slice) keep their values
+    # each set as 0/1 in its operand's own dtype (a scatter's update computation is typed)
+    ds = [np.asarray(deps[i], _float_dtype(eqn.invars[i].aval)) for i in data]
     out = jax.vmap(apply, in_axes=-1, out_axes=-1)(*ds)
     return [np.asarray(out) > 0]
 

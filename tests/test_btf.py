@@ -56,10 +56,12 @@ def test_structural_pattern_follows_each_kind_of_operation():
             branch,  # union of the branches: q2, q3
             jnp.reshape(jnp.outer(q[:2], q[6:8]), -1)[3],  # q1 * q7
             loop,
+            (q[:3] * 2.0).at[1].set(q[5] * q[6])[1],  # a scatter: the written value's q5, q6
+            (q[:3] * 2.0).at[2].add(q[7])[2],  # a scatter-add: q2 and q7
         ])
 
     P = jacobian_pattern(lambda q: fn(q), np.zeros(8))
-    want = [[0, 4], [2], [1], [1, 2], [4, 5], [2, 3], [1, 7], list(range(8))]
+    want = [[0, 4], [2], [1], [1, 2], [4, 5], [2, 3], [1, 7], list(range(8)), [5, 6], [2, 7]]
     for i, cols in enumerate(want):
         assert list(np.flatnonzero(P[i])) == cols, (i, np.flatnonzero(P[i]))
 
@@ -218,22 +220,31 @@ def test_block_solves_agree_with_dense_lu(name):
     assert_agrees_with_lu(model.constraints, t, model.params, btf, lu, nonfinite=7)
 
 
-def test_a_singular_configuration_is_reported_singular():
-    """A slider-crank whose driver row is replaced by a multiple of another row: structurally
-    the same pattern, numerically singular everywhere; block steps must say so, as LU does."""
-    model = jaxmb.models.slider_crank()
-    cons = model.constraints
+def test_a_numerically_singular_block_is_reported_singular():
+    """Two equations in (x, y) with proportional gradients everywhere, and z on its own:
+    structurally a 2x2 block and a 1x1 (block steps are taken), numerically singular; block
+    steps must say so, as dense LU does. A structurally singular C (two rows in one column
+    only) has no block structure and takes LU steps."""
 
-    def fn(q, t, p):
-        c = cons(q, t, p)
-        return c.at[8].set(c[6] * 2.0)
+    def fn(q, t):
+        x, y, z = q
+        return jnp.stack([x + y**3 - 1.0, 2.0 * x + 2.0 * y**3 - 2.5, z**2 - 1.0])
 
-    q0s = np.asarray(model.q0) + 0.01 * np.random.default_rng(0).normal(size=(16, 9))
-    for solver in ("btf", "lu"):
-        sol = jaxmb.solve_batch(fn, q0s, 0.0, model.params, linear_solver=solver)
-        assert set(np.asarray(sol.status).tolist()) <= {Status.SINGULAR_JACOBIAN,
-                                                        Status.MAX_ITERATIONS}
-        assert not np.asarray(sol.converged).any()
+    cons = jaxmb.Constraints(fn)
+    cfg = _newton._config(cons, jnp.zeros(3), 0.0, None, 50, False, None, "auto")
+    assert _newton._with_blocks(cons, cfg, jnp.zeros(3), 0.0, None, "auto").solver == "btf"
+    q0s = 1.0 + 0.3 * np.random.default_rng(0).normal(size=(16, 3))
+    for solver in ("auto", "lu"):
+        sol = jaxmb.solve_batch(cons, q0s, 0.0, linear_solver=solver)
+        assert set(np.asarray(sol.status).tolist()) == {Status.SINGULAR_JACOBIAN}
+
+    def twice(q, t):
+        return jnp.stack([q[0] - 1.0, 2.0 * q[0] - 2.0, q[1] + q[2], q[2] - 0.5])[:3]
+
+    twice_cons = jaxmb.Constraints(twice)
+    cfg = _newton._config(twice_cons, jnp.zeros(3), 0.0, None, 50, False, None, "btf")
+    assert _newton._with_blocks(twice_cons, cfg, jnp.zeros(3), 0.0, None,
+                                "btf").solver == "lu"
 
 
 def test_single_solve_with_blocks_and_its_gradient():
