@@ -125,43 +125,57 @@ class _Tuned:
         return out
 
     def _call(self, name, options, args):
+        """(fun(*args) compiled with ``options``, whether it ran as that compiled program: not
+        when a user's jit is tracing around concrete arguments, where a nested jit inlines)."""
         jitted = self._compiled.get((name, tuple(sorted(options.items()))))
         if jitted is None:
             jitted = self._compiled[(name, tuple(sorted(options.items())))] = (
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
         try:
-            return jitted(*args)
+            out = jitted(*args)
         except ValueError as err:
             # Concrete arguments, but called while a user's jit is tracing: a nested jit.
             if jitted is self._plain or "compiler_options" not in str(err):
                 raise
-            return self._plain(*args)
+            return self._plain(*args), False
+        return out, not is_traced(out)
 
     def __call__(self, *args):
         if is_traced(args):
             return self._plain(*args)
         leaves, tree = jax.tree_util.tree_flatten(args)
-        sig = (tree, tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else type(x))
-                           for x in leaves))
         candidates = self._options()
+        if not candidates:
+            raise ValueError("tuned_jit: this jaxlib accepts none of the variants' compiler "
+                             f"options: {[name for name, _ in self._variants]}")
+        # the candidates are part of the key: a choice made under JAXMB_XLA_DEFAULTS=1 does
+        # not stand for the tuned case, nor the reverse
+        sig = (tree, tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else type(x))
+                           for x in leaves), tuple(candidates))
         name = self.choices.get(sig)
         if name in candidates:
-            return self._call(name, candidates[name], args)
+            return self._call(name, candidates[name], args)[0]
         if len(candidates) == 1:
             (name, options), = candidates.items()
-            self.choices[sig] = name
-            return self._call(name, options, args)
+            out, compiled = self._call(name, options, args)
+            if compiled:
+                self.choices[sig] = name
+            return out
+        first, compiled = self._call(*next(iter(candidates.items())), args)
+        if not compiled:  # inlined into a user's jit: nothing to time
+            return first
         # First call with this signature: compile every variant and run each once to warm it
         # up, then time them in interleaved rounds (at least one, more while they are quick:
         # up to _TUNE_ROUNDS or _TUNE_SECONDS in all), keep the fastest of each and serve the
         # signature with the fastest variant. The result is the same function either way.
-        for name, options in candidates.items():
-            jax.block_until_ready(self._call(name, options, args))
+        jax.block_until_ready(first)
+        for name, options in list(candidates.items())[1:]:
+            jax.block_until_ready(self._call(name, options, args)[0])
         times, out, spent = dict.fromkeys(candidates, math.inf), None, 0.0
         for _ in range(_TUNE_ROUNDS):
             for name, options in candidates.items():
                 start = time.perf_counter()
-                result = jax.block_until_ready(self._call(name, options, args))
+                result = jax.block_until_ready(self._call(name, options, args)[0])
                 dt = time.perf_counter() - start
                 spent += dt
                 if dt < min(times.values()):

@@ -661,10 +661,16 @@ def btf_structure(pattern) -> Blocks | None:
     return Blocks(blocks, tuple(rows_nz))
 
 
+BTF_MAX_N = 32  # the substitution is unrolled: compile time grows with the entries (a
+# triangular pattern of 5 entries a row compiled in 5 s at n = 50, 44 s at n = 200)
+
+
 def btf_pays(blocks: Blocks | None) -> bool:
     """Whether block substitution beats one dense LU: more than one diagonal block, none larger
-    than BTF_MAX_BLOCK (the 21-coordinate spatial slider-crank has one of 10: dense)."""
-    return blocks is not None and len(blocks.blocks) > 1 and blocks.largest <= BTF_MAX_BLOCK
+    than BTF_MAX_BLOCK (the 21-coordinate spatial slider-crank has one of 10: dense), and at
+    most BTF_MAX_N coordinates."""
+    return (blocks is not None and len(blocks.blocks) > 1 and blocks.largest <= BTF_MAX_BLOCK
+            and blocks.n <= BTF_MAX_N)
 
 
 def _eliminate_block(A, b, threshold):
@@ -730,7 +736,10 @@ def btf_newton_steps(J, r, blocks: Blocks):
     non-finite lane or a pivot of a diagonal block at most ``n * eps`` is singular, and its step
     is zero. Blocks are solved in order, each after subtracting the columns of earlier blocks;
     within a block, partial pivoting. The scaling works on all entries at once ((entries, B)
-    arrays, static gathers), the substitution entry by entry.
+    arrays, static gathers), the substitution entry by entry. The pivots are those of each
+    block, not of a dense LU of the whole matrix, so near a singular C_q the two tests can
+    disagree on which guesses are singular (they agree in exact arithmetic: the determinant is
+    the product of the blocks').
     """
     n = blocks.n
     entries, pos, by_row, by_col, rows, cols = _btf_layout(blocks)

@@ -52,12 +52,12 @@ _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "remat":
 
 
 def _inexact(aval) -> bool:
-    return np.issubdtype(np.dtype(aval.dtype), np.inexact)
+    # jnp.issubdtype knows bfloat16 and the float8 types (np.issubdtype does not: kind "V")
+    return bool(jax.numpy.issubdtype(aval.dtype, jax.numpy.inexact))
 
 
 def _float_dtype(aval):
-    dtype = np.dtype(aval.dtype)
-    return dtype if np.issubdtype(dtype, np.floating) else np.float32
+    return aval.dtype if jax.numpy.issubdtype(aval.dtype, jax.numpy.floating) else np.float32
 
 
 def _zeros(aval, n):
@@ -173,7 +173,9 @@ def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
         return env[v]
 
     for v, c in zip(jaxpr.constvars, consts, strict=True):
-        env[v] = (c, _zeros(v.aval, n))
+        # a const may be a tracer (fn closes over a traced value under a user's jit): its value
+        # is unknown here, and it does not depend on q
+        env[v] = (None if isinstance(c, jax.core.Tracer) else c, _zeros(v.aval, n))
     for v, val, d in zip(jaxpr.invars, in_vals, in_deps, strict=True):
         env[v] = (val, d)
     for eqn in jaxpr.eqns:

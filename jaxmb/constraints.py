@@ -46,7 +46,7 @@ _REV_FACTOR = 3
 
 
 def _as_float_array(q, name="q"):
-    if isinstance(q, np.ndarray) and q.dtype.kind not in "biuf":  # strings, objects, complex
+    if isinstance(q, np.ndarray) and q.dtype.kind in "USOcMm":  # strings, objects, complex
         raise TypeError(f"{name} must be a real floating-point array, got dtype {q.dtype}")
     q = jnp.asarray(q)
     if not (jnp.issubdtype(q.dtype, jnp.floating) or jnp.issubdtype(q.dtype, jnp.integer)
@@ -460,7 +460,7 @@ class Constraints:
         if batch_axis not in (0, 1, -1):
             raise ValueError(f"batched: batch_axis must be 0 (states as rows, (B, n)) or -1 "
                              f"(states as columns, (n, B)), got {batch_axis!r}")
-        return _batched_term(self, term, 0 if batch_axis == 0 else -1)
+        return _batched_term(self, self.name, term, 0 if batch_axis == 0 else -1)
 
 
 # per-state vectors each term takes after q
@@ -539,8 +539,9 @@ def _batch_array(x, name, dtype=None):
 
 
 @functools.lru_cache(maxsize=256)
-def _batched_term(cons: Constraints, term: str, batch_axis: int) -> BatchedTerm:
-    # equal Constraints (the same fn) share one BatchedTerm, so its compiles and choices
+def _batched_term(cons: Constraints, name: str, term: str, batch_axis: int) -> BatchedTerm:
+    # equal Constraints (the same fn, and the same name for messages) share one BatchedTerm,
+    # so its compiles and choices
     return BatchedTerm(cons, term, batch_axis)
 
 

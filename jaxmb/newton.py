@@ -623,9 +623,10 @@ _OPTIONS_DOC = """
         least squares for non-square systems; :func:`solve_batch` takes banded LU steps for
         square n >= 16 when C_q is banded after reordering its rows and columns, as chains of
         bodies are, and otherwise block substitution when C_q's structural pattern orders
-        block triangular with several blocks of at most 8, as small mechanisms' do), or one of
-        "gauss", "lu" (dense LU), "band", "btf", "lstsq". "band" reads the sparsity of C_q at
-        a few guesses and finds a row and column order that makes it banded; each pass checks
+        block triangular with several blocks of at most 8 (n <= 32), as small mechanisms'
+        do), or one of "gauss", "lu" (dense LU), "band", "btf", "lstsq". "band" reads the
+        sparsity of C_q at a few guesses and finds a row and column order that makes it
+        banded; each pass checks
         every running guess's C_q against that band (one extra jvp along a random probe), and
         a pass where one leaves it takes dense LU steps instead. With traced arguments (inside
         a user's jit, vmap or grad) there is no pattern to read, and "band" takes dense LU

@@ -69,13 +69,37 @@ def test_structural_pattern_follows_each_kind_of_operation():
 def test_structural_pattern_is_read_under_a_users_jit():
     model = jaxmb.models.slider_crank()
     cons = model.constraints
+    chosen = []
 
     @jax.jit
-    def solved(q0):
-        return jaxmb.solve(cons, q0, 0.0, model.params, linear_solver="btf").q
+    def solved(q0, scale):
+        cfg = _newton._config(cons, q0, 0.0, model.params, 50, False, None, "btf")
+        chosen.append(_newton._with_blocks(cons, cfg, q0, 0.0, model.params, "btf").solver)
+        # a function closing over a traced value: its pattern is still read (the value is not)
+        def scaled(q, t, p):
+            return cons(q, t, p) * scale
 
-    q = solved(jnp.asarray(model.q0) + 0.01)
+        return jaxmb.solve(scaled, q0, 0.0, model.params, linear_solver="btf").q
+
+    q = solved(jnp.asarray(model.q0) + 0.01, 2.0)
+    assert chosen == ["btf"]  # block steps under the trace, not the LU fallback
     assert float(jnp.max(jnp.abs(cons(q, 0.0, model.params)))) < 1e-12
+    M = jnp.asarray(np.triu(np.ones((4, 4))))
+    closes = jax.jit(lambda a, q0s: jaxmb.solve_batch(lambda q, t: (a * M) @ q + q**3 - 1.0,
+                                                      q0s).q)
+    q = closes(2.0, jnp.full((3, 4), 0.3))
+    np.testing.assert_allclose(np.asarray((2.0 * M) @ q[0] + q[0] ** 3), 1.0, atol=1e-10)
+
+
+def test_structural_pattern_of_bfloat16_parts():
+    """bfloat16 is not a numpy inexact type: its dependencies must not be dropped."""
+    def fn(q):
+        x, y = q[0], q[1]
+        return jnp.stack([x - (y.astype(jnp.bfloat16) * jnp.bfloat16(3.0)).astype(q.dtype),
+                          y - 0.5 * x])
+
+    P = jacobian_pattern(fn, np.zeros(2))
+    assert P.all()
 
 
 def _block_triangular(rng, sizes, B=1, scramble=True):
@@ -124,6 +148,9 @@ def test_btf_structure_rejects_what_it_cannot_order():
     assert not _linalg.btf_pays(_linalg.btf_structure(np.ones((6, 6), bool)))  # one block
     assert not _linalg.btf_pays(_linalg.btf_structure(
         _block_triangular(np.random.default_rng(0), [2, 9])[1]))  # a block of 9 > 8
+    # many small blocks, but too many coordinates to unroll (compile time)
+    assert not _linalg.btf_pays(_linalg.btf_structure(np.eye(_linalg.BTF_MAX_N + 1, dtype=bool)))
+    assert _linalg.btf_pays(_linalg.btf_structure(np.eye(_linalg.BTF_MAX_N, dtype=bool)))
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -265,12 +292,22 @@ def test_single_solve_with_blocks_and_its_gradient():
     np.testing.assert_allclose(np.asarray(grad), np.asarray(fd), rtol=1e-6, atol=1e-8)
 
 
-def test_traced_solve_batch_and_float32_take_block_steps():
+def test_traced_solve_batch_and_float32_take_block_steps(monkeypatch):
     model = jaxmb.models.slider_crank()
     q0s = np.asarray(model.q0) + 0.05 * np.random.default_rng(1).normal(size=(64, 9))
     ref = jaxmb.solve_batch(model.constraints, q0s, 0.0, model.params, linear_solver="lu")
+    solvers = []
+    real = _newton._with_blocks
+
+    def spy(*args):
+        cfg = real(*args)
+        solvers.append(cfg.solver)
+        return cfg
+
+    monkeypatch.setattr(_newton, "_with_blocks", spy)
     traced = jax.jit(lambda q: jaxmb.solve_batch(model.constraints, q, 0.0, model.params).q)
     np.testing.assert_allclose(np.asarray(traced(q0s)), np.asarray(ref.q), atol=1e-10)
+    assert solvers == ["btf"]
     sol = jaxmb.solve_batch(model.constraints, q0s.astype(np.float32), 0.0, model.params)
     assert sol.q.dtype == jnp.float32 and np.asarray(sol.converged).all()
 

@@ -90,5 +90,12 @@ def test_tuned_jit_times_the_variants_it_can_compile(monkeypatch):
     np.testing.assert_allclose(jax.jit(f)(x, 3.0), 3.0 * np.sin(np.asarray(x)) ** 2,
                                rtol=1e-12)
     assert len(f.choices) == 1
+    # concrete arguments while a user's jit traces: inlined, nothing timed or recorded
+    fresh = _compile.tuned_jit(lambda x, s: s * jnp.sin(x) ** 2)
+    np.testing.assert_allclose(jax.jit(lambda: fresh(x, 3.0))(), 3.0 * np.sin(np.asarray(x)) ** 2,
+                               rtol=1e-12)
+    assert not fresh.choices and not fresh.timings
+    with pytest.raises(ValueError, match="accepts none of the variants"):
+        _compile.tuned_jit(lambda x: x, variants=(("bogus", bogus),))(x)
     g = jax.grad(lambda s: jnp.sum(f(x, s)))(2.0)
     np.testing.assert_allclose(g, np.sum(np.sin(np.asarray(x)) ** 2), rtol=1e-12)

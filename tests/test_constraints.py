@@ -724,3 +724,5 @@ def test_batched_errors():
         f(case.q)
     with pytest.raises(TypeError, match=r"q_dot must be a real floating-point array"):
         f(case.q, np.full(case.q.shape, "x"), 0.0, p)
+    # numpy arrays of bfloat16 (an ml_dtypes type, numpy kind "V") are floating arrays
+    assert np.isfinite(np.asarray(cons(np.asarray(case.q[0], jnp.bfloat16), 0.0, p))).all()
