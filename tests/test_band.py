@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _solve_helpers import assert_agrees_with_lu
+from _solve_helpers import assert_agrees_with_lu, assert_single_solve_and_gradient
 
 import jaxmb
 from jaxmb import Status, _linalg
@@ -181,20 +181,7 @@ def test_banded_solves_agree_with_dense_lu(n_links):
 def test_single_solve_with_the_band_and_its_gradient():
     chain = jaxmb.models.closed_chain(8)
     q0 = jnp.asarray(_chain_guesses(chain, 1, 0.05)[0])
-
-    def solved(p, solver):
-        params = dict(chain.params, ground=p)
-        return jaxmb.solve(chain.constraints, q0, 0.2, params, linear_solver=solver)
-
-    g = float(chain.params["ground"])
-    a, b = solved(g, "band"), solved(g, "lu")
-    assert int(a.status) == Status.CONVERGED and int(a.iterations) == int(b.iterations)
-    np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), atol=1e-12)
-    # d q / d ground through the implicit function theorem, against central differences
-    grad = jax.jacfwd(lambda p: solved(p, "band").q)(g)
-    h = 1e-6
-    fd = (solved(g + h, "band").q - solved(g - h, "band").q) / (2 * h)
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(fd), rtol=1e-6, atol=1e-8)
+    assert_single_solve_and_gradient(chain, q0, 0.2, "ground", "band")
 
 
 @pytest.mark.parametrize("solver", ["band", "lu"])

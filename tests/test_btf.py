@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _solve_helpers import assert_agrees_with_lu
+from _solve_helpers import assert_agrees_with_lu, assert_single_solve_and_gradient
 
 import jaxmb
 from jaxmb import Status, _linalg
@@ -276,20 +276,7 @@ def test_a_numerically_singular_block_is_reported_singular():
 
 def test_single_solve_with_blocks_and_its_gradient():
     model = jaxmb.models.slider_crank()
-    q0 = jnp.asarray(model.q0) + 0.02
-
-    def solved(l2, solver):
-        params = dict(model.params, rod=l2)
-        return jaxmb.solve(model.constraints, q0, 0.3, params, linear_solver=solver)
-
-    l2 = float(model.params["rod"])
-    a, b = solved(l2, "btf"), solved(l2, "lu")
-    assert int(a.status) == Status.CONVERGED and int(a.iterations) == int(b.iterations)
-    np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), atol=1e-12)
-    grad = jax.jacfwd(lambda p: solved(p, "btf").q)(l2)
-    h = 1e-6
-    fd = (solved(l2 + h, "btf").q - solved(l2 - h, "btf").q) / (2 * h)
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(fd), rtol=1e-6, atol=1e-8)
+    assert_single_solve_and_gradient(model, jnp.asarray(model.q0) + 0.02, 0.3, "rod", "btf")
 
 
 def test_traced_solve_batch_and_float32_take_block_steps(monkeypatch):
