@@ -87,15 +87,22 @@ def kernel_jit(fun=None, *, static_argnames=()):
         if jitted is None:
             jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
                                              compiler_options=options)
-        try:
-            return jitted(*args, **kwargs)
-        except ValueError as err:
-            # Concrete arguments, but called while a user's jit is tracing: a nested jit.
-            if jitted is plain or "compiler_options" not in str(err):
-                raise
-            return plain(*args, **kwargs)
+        return _call_or_inline(jitted, plain, args, kwargs)[0]
 
     return call
+
+
+def _call_or_inline(jitted, plain, args, kwargs=None):
+    """(jitted(*args, **kwargs), True), or (plain(...), False) when ``jitted`` has compiler
+    options and is called while a user's jit is tracing (concrete arguments, so not caught by
+    :func:`is_traced`): a nested jit takes no options, and the plain one inlines."""
+    kwargs = kwargs or {}
+    try:
+        return jitted(*args, **kwargs), True
+    except ValueError as err:
+        if jitted is plain or "compiler_options" not in str(err):
+            raise
+        return plain(*args, **kwargs), False
 
 
 _TUNE_ROUNDS = 10
@@ -131,14 +138,8 @@ class _Tuned:
         if jitted is None:
             jitted = self._compiled[(name, tuple(sorted(options.items())))] = (
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
-        try:
-            out = jitted(*args)
-        except ValueError as err:
-            # Concrete arguments, but called while a user's jit is tracing: a nested jit.
-            if jitted is self._plain or "compiler_options" not in str(err):
-                raise
-            return self._plain(*args), False
-        return out, not is_traced(out)
+        out, compiled = _call_or_inline(jitted, self._plain, args)
+        return out, compiled and not is_traced(out)
 
     def __call__(self, *args):
         if is_traced(args):

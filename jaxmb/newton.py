@@ -579,9 +579,10 @@ def _block_structure(cons, q, t, params):
 def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
     """``cfg`` with block substitution when C_q's structural pattern (read from the program of
     C: shapes only, so ``q``, ``t`` and ``params`` may be traced) orders block triangular with
-    more than one block, none larger than ``BTF_MAX_BLOCK`` (``"auto"``, in place of dense LU
-    or unrolled elimination: task 4's two 1x1 blocks ran 1.25x faster than the elimination),
-    or with no block larger than that (``"btf"``; dense LU otherwise)."""
+    more than one block, none larger than ``BTF_MAX_BLOCK``, in at most ``BTF_MAX_N``
+    coordinates (``"auto"``, in place of dense LU or unrolled elimination: task 4's two 1x1
+    blocks ran 1.25x faster than the elimination), or with no block larger than
+    ``BTF_MAX_BLOCK`` (``"btf"``; dense LU otherwise)."""
     auto = linear_solver == "auto" and cfg.solver in ("lu", "gauss")
     if not (auto or linear_solver == "btf") or cfg.jacobian_every != 1:
         return cfg
@@ -626,14 +627,13 @@ _OPTIONS_DOC = """
         block triangular with several blocks of at most 8 (n <= 32), as small mechanisms'
         do), or one of "gauss", "lu" (dense LU), "band", "btf", "lstsq". "band" reads the
         sparsity of C_q at a few guesses and finds a row and column order that makes it
-        banded; each pass checks
-        every running guess's C_q against that band (one extra jvp along a random probe), and
-        a pass where one leaves it takes dense LU steps instead. With traced arguments (inside
-        a user's jit, vmap or grad) there is no pattern to read, and "band" takes dense LU
-        steps. "btf" reads the pattern from the program of C (no values needed, so also under
-        transformations) and solves block by block, with partial pivoting inside each block;
-        dense LU when a block is larger than 8. "band" and "btf": full Newton steps only
-        (``jacobian_every=1``)."""
+        banded; each pass checks every running guess's C_q against that band (one extra jvp
+        along a random probe), and a pass where one leaves it takes dense LU steps instead.
+        With traced arguments (inside a user's jit, vmap or grad) there is no pattern to
+        read, and "band" takes dense LU steps. "btf" reads the pattern from the program of C
+        (no values needed, so also under transformations) and solves block by block, with
+        partial pivoting inside each block; dense LU when a block is larger than 8. "band"
+        and "btf": full Newton steps only (``jacobian_every=1``)."""
 
 
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None, max_iter: int = 50,
