@@ -116,7 +116,7 @@ class _Tuned:
         self._fun = fun
         self._plain = jax.jit(fun)
         self._variants = variants
-        self._compiled = {}  # variant name -> jax.jit(fun, compiler_options=...)
+        self._compiled = {}  # sorted options -> jax.jit(fun, compiler_options=...)
         self.choices = {}  # argument signature -> variant name
         self.timings = {}  # argument signature -> {variant name: seconds of one call}
         functools.update_wrapper(self, fun)
@@ -131,12 +131,13 @@ class _Tuned:
                 out[name] = {**base, **dict(extra)}
         return out
 
-    def _call(self, name, options, args):
+    def _call(self, options, args):
         """(fun(*args) compiled with ``options``, whether it ran as that compiled program: not
         when a user's jit is tracing around concrete arguments, where a nested jit inlines)."""
-        jitted = self._compiled.get((name, tuple(sorted(options.items()))))
+        key = tuple(sorted(options.items()))
+        jitted = self._compiled.get(key)
         if jitted is None:
-            jitted = self._compiled[(name, tuple(sorted(options.items())))] = (
+            jitted = self._compiled[key] = (
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
         out, compiled = _call_or_inline(jitted, self._plain, args)
         return out, compiled and not is_traced(out)
@@ -155,14 +156,14 @@ class _Tuned:
                            for x in leaves), tuple(candidates))
         name = self.choices.get(sig)
         if name in candidates:
-            return self._call(name, candidates[name], args)[0]
+            return self._call(candidates[name], args)[0]
         if len(candidates) == 1:
             (name, options), = candidates.items()
-            out, compiled = self._call(name, options, args)
+            out, compiled = self._call(options, args)
             if compiled:
                 self.choices[sig] = name
             return out
-        first, compiled = self._call(*next(iter(candidates.items())), args)
+        first, compiled = self._call(next(iter(candidates.values())), args)
         if not compiled:  # inlined into a user's jit: nothing to time
             return first
         # First call with this signature: compile every variant and run each once to warm it
@@ -170,13 +171,13 @@ class _Tuned:
         # up to _TUNE_ROUNDS or _TUNE_SECONDS in all), keep the fastest of each and serve the
         # signature with the fastest variant. The result is the same function either way.
         jax.block_until_ready(first)
-        for name, options in list(candidates.items())[1:]:
-            jax.block_until_ready(self._call(name, options, args)[0])
+        for options in list(candidates.values())[1:]:
+            jax.block_until_ready(self._call(options, args)[0])
         times, out, spent = dict.fromkeys(candidates, math.inf), None, 0.0
         for _ in range(_TUNE_ROUNDS):
             for name, options in candidates.items():
                 start = time.perf_counter()
-                result = jax.block_until_ready(self._call(name, options, args)[0])
+                result = jax.block_until_ready(self._call(options, args)[0])
                 dt = time.perf_counter() - start
                 spent += dt
                 if dt < min(times.values()):

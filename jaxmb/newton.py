@@ -559,21 +559,21 @@ def _sparsity(cons, q0s, t, params):
     return np.any((J != 0) | ~np.isfinite(J), axis=0)
 
 
-_BLOCKS_CACHE: dict = {}
-
-
 def _block_structure(cons, q, t, params):
     """:func:`jaxmb._linalg.btf_structure` of C_q's structural pattern, cached per function and
     per shapes and dtypes of the arguments (all the pattern depends on): reading it walks C's
     jaxpr, 20 ms for the slider-crank and 190 ms for the spatial one."""
     leaves, tree = jax.tree_util.tree_flatten((q, t, params))
-    key = (cons, tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
-    if key not in _BLOCKS_CACHE:
-        if len(_BLOCKS_CACHE) >= 256:
-            _BLOCKS_CACHE.clear()
-        pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
-        _BLOCKS_CACHE[key] = _linalg.btf_structure(pattern)
-    return _BLOCKS_CACHE[key]
+    return _block_structure_of(cons, tree, tuple((np.shape(x), jnp.result_type(x))
+                                                 for x in leaves))
+
+
+@functools.lru_cache(maxsize=256)
+def _block_structure_of(cons, tree, avals):
+    q, t, params = jax.tree_util.tree_unflatten(
+        tree, [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in avals])
+    pattern = jacobian_pattern(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params)
+    return _linalg.btf_structure(pattern)
 
 
 def _with_blocks(cons, cfg: _Config, q, t, params, linear_solver):
