@@ -364,3 +364,24 @@ def test_bad_arguments_raise_clear_errors():
         jaxmb.simulate(m.dynamics, m.q0, np.zeros(2), np.linspace(0, 1, 3), m.params)
     with pytest.raises(TypeError, match="expected a jaxmb.Dynamics"):
         jaxmb.simulate(m.constraints, m.q0, m.q_dot0, np.linspace(0, 1, 3), m.params)
+
+
+def test_a_free_body_without_constraints():
+    """Zero constraints: solves converge at once, the state is its own consistent state, and
+    a free bob in gravity falls as x = x0, y = -g t^2 / 2."""
+    mech = Mechanism("planar", gravity=(0.0, -9.81))
+    mech.add_body("bob", x=1.0, mass=2.0, inertia=0.5)
+    model = mech.to_model({}, q0=[1.0, 0.0, 0.0])
+    sol = jaxmb.solve(model.constraints, model.q0)
+    assert int(sol.status) == jaxmb.Status.CONVERGED and int(sol.iterations) == 0
+    batch = jaxmb.solve_batch(model.constraints, np.ones((5, 3)))
+    assert np.all(np.asarray(batch.status) == jaxmb.Status.CONVERGED)
+    q, q_dot, status = jaxmb.consistent_initial_state(model.dynamics, model.q0, [0.0, 0.0, 0.3],
+                                                      return_status=True)
+    np.testing.assert_array_equal(np.asarray(q), model.q0)
+    np.testing.assert_array_equal(np.asarray(q_dot), [0.0, 0.0, 0.3])
+    assert int(status) == DynamicsStatus.OK
+    times = np.linspace(0.0, 1.0, 5)
+    res = jaxmb.simulate(model.dynamics, q, q_dot, times, **TIGHT)
+    np.testing.assert_allclose(np.asarray(res.q[:, 1]), -9.81 * times**2 / 2, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(res.q[:, 2]), 0.3 * times, atol=1e-12)

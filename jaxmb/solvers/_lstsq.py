@@ -50,6 +50,9 @@ class LeastSquares(DenseSolver):
 
     def solve(self, lin, rhs, tol=None):
         J, _ = lin.data
+        if 0 in J.shape[1:]:  # no equations (or no unknowns): the step is zero, never singular
+            return (jnp.zeros(J.shape[:1] + J.shape[2:], rhs.dtype),
+                    jnp.zeros(J.shape[:1], bool))
         J = jnp.where(lin.finite[:, None, None], J, 0.0)
         usv = jax.lax.map(lambda a: jnp.linalg.svd(a, full_matrices=False), J)
         tol = jnp.zeros(rhs.shape[:1], rhs.dtype) if tol is None else tol
