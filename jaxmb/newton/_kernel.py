@@ -26,7 +26,7 @@ from ._types import HANDOFF, RUNNING, Status, default_tolerances
 
 __all__ = ["DEFAULT_MAX_ITER", "METHODS", "NEWTON_PASSES", "STALL", "Options", "State",
            "init_state", "merge_lanes", "phases", "resolve_tolerances", "restart", "run_lanes",
-           "run_phases"]
+           "run_phases", "run_queue"]
 
 METHODS = ("auto", "newton", "lm")
 DEFAULT_MAX_ITER = {"newton": 50, "auto": 100, "lm": 100}
@@ -214,10 +214,8 @@ def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
         r2, rn2, rf2
 
 
-def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
-              exit_active):
-    """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
-    are (then the caller repacks the running ones into fewer lanes)."""
+def _lane_functions(cons, t, params, atol, rtol):
+    """C of one lane at its guesses' dtype, and the tolerance of a lane."""
 
     def f(q):
         # the guesses' dtype sets the precision: float64 params must not promote a float32 C
@@ -226,25 +224,118 @@ def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, 
     def tolerance(scale, q):
         return _tolerance(atol, rtol, scale, q)
 
+    return f, tolerance
+
+
+def _where_lanes(mask, new, old):
+    """Per lane, the leaves of ``new`` where ``mask``, else those of ``old``."""
+    return jax.tree_util.tree_map(
+        lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), new, old)
+
+
+def _running(status):
+    return jnp.sum((status == RUNNING).astype(jnp.int32))
+
+
+def _pass(f, solver, opts, tolerance, carry):
+    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite); finished
+    lanes are carried unchanged."""
+    st, r, rnorm, r_finite = carry
+    active = st.status == RUNNING
+    carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
+    if opts.method == "lm":
+        new = lm_pass(f, solver.mode, opts, *carry, tolerance)
+    else:
+        new = _newton_pass(f, solver, opts, *carry, tolerance)
+    return _where_lanes(active, new, (st, r, rnorm, r_finite))
+
+
+def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
+              exit_active):
+    """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
+    are (then the caller repacks the running ones into fewer lanes)."""
+    f, tolerance = _lane_functions(cons, t, params, atol, rtol)
+
     def cond(carry):
-        count = jnp.sum((carry[0].status == RUNNING).astype(jnp.int32))
+        count = _running(carry[0].status)
         return (count > 0) & (count > exit_active)
 
-    def body(carry):
-        st, r, rnorm, r_finite = carry
-        active = st.status == RUNNING
-        carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
-
-        if opts.method == "lm":
-            new = lm_pass(f, solver.mode, opts, *carry, tolerance)
-        else:
-            new = _newton_pass(f, solver, opts, *carry, tolerance)
-        return jax.tree_util.tree_map(
-            lambda x, y: jnp.where(active.reshape(active.shape + (1,) * (x.ndim - 1)), x, y),
-            new, (st, r, rnorm, r_finite))
-
     r, rnorm, r_finite = jax.vmap(lambda q: _residual(f, q))(state.q)
-    return jax.lax.while_loop(cond, body, (state, r, rnorm, r_finite))[0]
+    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, c),
+                              (state, r, rnorm, r_finite))[0]
+
+
+_RESULT_FIELDS = ("q", "k", "status", "residual_norm", "step_norm")
+
+
+def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, params, atol,
+              rtol, lanes: int, refill_at, exit_active):
+    """Advance the first ``count`` rows of ``queue`` (fresh guesses: rows of
+    :func:`init_state` or :func:`restart`) through ``lanes`` lanes that refill
+    themselves: once ``refill_at`` lanes have finished (or none is running), the finished ones
+    are written back to their rows and take the next rows of the queue. Returns the queue with
+    every loaded row written back: finished, or still running where the queue ran dry and at
+    most ``exit_active`` lanes were left running (the caller packs those into fewer lanes).
+
+    One call serves many chunks' worth of guesses: no host round trip between them, and no
+    lane waits for a chunk's slowest guess while the queue has work.
+    """
+    f, tolerance = _lane_functions(cons, t, params, atol, rtol)
+    S = queue.q.shape[0]
+    count = jnp.minimum(jnp.asarray(count, jnp.int32), S)
+
+    def residuals(q):
+        return jax.vmap(lambda x: _residual(f, x))(q)
+
+    def write_back(queue, st, mask, slot, fields=State._fields):
+        idx = jnp.where(mask, slot, S)  # S is out of bounds: dropped
+        return queue._replace(**{
+            name: jax.tree_util.tree_map(lambda a, x: a.at[idx].set(x, mode="drop"),
+                                         getattr(queue, name), getattr(st, name))
+            for name in fields})
+
+    def refill(c):
+        (st, r, rnorm, r_finite), slot, nxt, queue = c
+        finished = (st.status != RUNNING) & (slot >= 0)
+        # a finished lane's result; q_prev and the method's carry matter only while running
+        queue = write_back(queue, st, finished, slot, _RESULT_FIELDS)
+        src = nxt + jnp.cumsum(finished, dtype=jnp.int32) - 1
+        load = finished & (src < count)
+        row = jnp.minimum(src, S - 1)
+        # a queued row is a fresh guess (its q0 and the updates it has taken)
+        fresh = init_state(queue.q[row], opts, k=queue.k[row])
+        fresh = fresh._replace(status=queue.status[row])
+        st = _where_lanes(load, fresh, st)
+        rr = residuals(st.q)
+        r, rnorm, r_finite = _where_lanes(load, rr, (r, rnorm, r_finite))
+        slot = jnp.where(load, src, jnp.where(finished, -1, slot))
+        nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), count)
+        return (st, r, rnorm, r_finite), slot, nxt, queue
+
+    def cond(c):
+        (st, *_), _, nxt, _ = c
+        running = _running(st.status)
+        return (nxt < count) | ((running > 0) & (running > exit_active))
+
+    def body(c):
+        lanes_c, slot, nxt, queue = c
+        st = lanes_c[0]
+        n_finished = jnp.sum((st.status != RUNNING) & (slot >= 0), dtype=jnp.int32)
+        idle = _running(st.status) == 0
+        c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
+                         lambda c: c, c)
+        lanes_c, slot, nxt, queue = c
+        return _pass(f, solver, opts, tolerance, lanes_c), slot, nxt, queue
+
+    slot = jnp.arange(lanes, dtype=jnp.int32)
+    first = jax.tree_util.tree_map(lambda a: a[:lanes], queue)
+    loaded = slot < count
+    first = first._replace(status=jnp.where(loaded, first.status, Status.CONVERGED))
+    slot = jnp.where(loaded, slot, -1)
+    nxt = jnp.minimum(jnp.asarray(lanes, jnp.int32), count)
+    c = ((first, *residuals(first.q)), slot, nxt, queue)
+    (st, *_), slot, _, queue = jax.lax.while_loop(cond, body, c)
+    return write_back(queue, st, slot >= 0, slot)
 
 
 def phases(opts: Options) -> tuple[Options, ...]:

@@ -4,7 +4,9 @@ The guesses go through one compiled kernel in chunks of a fixed power-of-two siz
 batch size reuses the compiled kernel and memory stays bounded by the chunk. A chunk returns
 once a quarter of its lanes have finished, and the lanes still running are packed into fewer
 chunks (of 64 lanes once they no longer half fill a big one): neither finished nor slow guesses
-keep a chunk iterating.
+keep a chunk iterating. Over several devices, each device first takes a queue of up to
+QUEUE_CHUNKS chunks' worth of guesses through lanes that refill themselves (one call instead of
+one per chunk), and the stragglers it leaves go through the chunks as above.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from .._compile import kernel_jit
 from ..solvers import StepSolver
 from ._kernel import init_state, phases, restart, run_lanes
-from ._sharding import put_sharded, segment_sharded
+from ._sharding import put_sharded, queue_sharded, segment_sharded
 from ._types import HANDOFF, RUNNING, Status
 
 __all__ = ["lanes_per_chunk", "run_batch"]
@@ -43,9 +45,54 @@ def lanes_per_chunk(solver: StepSolver, itemsize: int, memory_budget: int) -> in
     return int(min(max(c, SMALL_CHUNK), MAX_CHUNK))
 
 
+QUEUE_CHUNKS = 16  # a queue call takes up to this many chunks' worth of guesses
+REFILL_FRACTION = 8  # lanes refill once 1/REFILL_FRACTION of them have finished
+
+
 @kernel_jit(static_argnames=("cons", "solver", "opts"))
 def _segment(cons, solver, opts, state, t, params, atol, rtol, exit_active):
     return run_lanes(cons, solver, opts, state, t, params, atol, rtol, exit_active)
+
+
+def _run_queues(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, report):
+    """The rows of the host state through every device's refilling lanes
+    (:func:`~jaxmb.newton._kernel.run_queue`), in calls of a power-of-two number of chunks'
+    worth of rows per device (at most QUEUE_CHUNKS, the last call padded), so a new batch size
+    reuses the compiled kernels. Rows left running come back RUNNING."""
+    B = state.q.shape[0]
+    n_dev = mesh.devices.size
+    per_dev = lanes * min(QUEUE_CHUNKS, 1 << (-(-B // (lanes * n_dev)) - 1).bit_length())
+    rows = per_dev * n_dev
+    refill_at = np.int32(max(1, lanes // REFILL_FRACTION))
+    exit_active = np.int32(int(lanes * (1.0 - EXIT_FRACTION)))
+    outs = []
+    for lo in range(0, B, rows):
+        n = min(rows, B - lo)
+        # each device's share: an equal part of the n rows, padded to per_dev
+        share = -(-n // n_dev)
+        counts = np.clip(n - share * np.arange(n_dev), 0, share).astype(np.int32)
+
+        def take(a, lo=lo, counts=counts, share=share):
+            parts = []
+            for d, c in enumerate(counts):
+                x = a[lo + d * share:lo + d * share + c]
+                x = x if c else a[:1]
+                parts.append(x if c == per_dev else np.concatenate(
+                    [x, np.repeat(x[:1], per_dev - len(x), axis=0)]))
+            return np.concatenate(parts)
+
+        sub = jax.tree_util.tree_map(take, state)
+        out = queue_sharded(cons, solver, opts, mesh, put_sharded(sub, mesh),
+                            put_sharded(counts, mesh), t, params, atol, rtol, lanes, refill_at,
+                            exit_active)
+        outs.append((lo, counts, share, out))
+    for lo, counts, share, out in outs:
+        for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out),
+                        strict=True):
+            b = np.asarray(b)
+            for d, c in enumerate(counts):
+                a[lo + d * share:lo + d * share + c] = b[d * per_dev:d * per_dev + c]
+        report(0, 1, 1, state.status)
 
 
 def _gather(state, idx, size):
@@ -98,8 +145,14 @@ def run_batch(cons, solver, opts, q0s, t, params, atol, rtol, lanes, mesh, progr
 def _run_phase(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, report):
     """The chunk loop of one phase over the host state (updated in place)."""
     B = state.q.shape[0]
-    pending = np.arange(B)
     n_dev = 1 if mesh is None else mesh.devices.size
+    if mesh is not None and B > lanes * n_dev:
+        # over several devices, refilling lanes: one call per device for many chunks, where
+        # a call per chunk spends more time handing lanes to the devices than they save
+        _run_queues(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, report)
+        pending = np.flatnonzero(state.status == RUNNING)
+    else:
+        pending = np.arange(B)
     small = min(SMALL_CHUNK, lanes)
     rounds = 0
     while pending.size:
@@ -107,7 +160,8 @@ def _run_phase(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, re
         # big chunks (``lanes`` per device, each device running its own loop) while the
         # running guesses fill them at least half; then chunks of ``small`` lanes
         big = pending.size * 2 >= lanes * n_dev and lanes > small
-        sharded = mesh is not None and pending.size > small
+        # a few stragglers are not worth the hand-over to several devices
+        sharded = mesh is not None and big
         size = (lanes if big else small) * (n_dev if sharded else 1)
         last = pending.size <= size  # the last chunk runs to the end
         outs = []

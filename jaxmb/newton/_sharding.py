@@ -8,9 +8,9 @@ import numpy as np
 
 from .._compile import kernel_jit
 from .._validation import is_traced
-from ._kernel import run_lanes
+from ._kernel import run_lanes, run_queue
 
-__all__ = ["BATCH_AXIS", "put_sharded", "resolve_devices", "segment_sharded"]
+__all__ = ["BATCH_AXIS", "put_sharded", "queue_sharded", "resolve_devices", "segment_sharded"]
 
 BATCH_AXIS = "batch"
 
@@ -83,3 +83,21 @@ def segment_sharded(cons, solver, opts, mesh, state, t, params, atol, rtol, exit
 
     return jax.shard_map(local, mesh=mesh, in_specs=(specs,), out_specs=specs,
                          check_vma=False)(state)
+
+
+@kernel_jit(static_argnames=("cons", "solver", "opts", "mesh", "lanes"))
+def queue_sharded(cons, solver, opts, mesh, queue, counts, t, params, atol, rtol, lanes,
+                  refill_at, exit_active):
+    """:func:`run_queue` on every device's share of the queue's rows (``counts``: the real
+    rows of each share), each device with its own ``lanes`` lanes."""
+    specs = jax.tree_util.tree_map(lambda a: lane_spec(a.ndim), queue)
+    platform = mesh.devices.flat[0].platform
+    local_solver = solver.sharded(platform)
+    local_opts = opts._replace(per_matrix=opts.per_matrix or platform == "cpu")
+
+    def local(q, count):
+        return run_queue(cons, local_solver, local_opts, q, count[0], t, params, atol, rtol,
+                         lanes, refill_at, exit_active)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(specs, lane_spec(1)), out_specs=specs,
+                         check_vma=False)(queue, counts)

@@ -204,8 +204,10 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
         callable ``progress(done, total)`` called after each chunk.
       devices: ``None`` (one device, or the devices ``q0s`` is already sharded over), ``"all"``
         (``jax.devices()``), or a list of devices. The guesses are spread over the devices,
-        ``chunk_size`` lanes per device per call, each device iterating on its own lanes; a
-        batch that does not divide evenly is padded and the padding removed. The sharded
+        each device taking an equal share of up to 16 chunks' worth of guesses per call through
+        ``chunk_size`` lanes that refill themselves from its share as guesses finish (its
+        stragglers then go through the chunks above); a batch that does not divide evenly is
+        padded and the padding removed. The sharded
         program is compiled apart from the single-device one, and XLA may round its lane
         arithmetic differently in the last bit (and on CPU devices, systems that need LAPACK
         run one matrix per call there: jaxlib's batched CPU kernels can deadlock across host
