@@ -1,4 +1,4 @@
-"""The four tasks of the seed assignment (shared/seed), each in a few lines of jaxmb.
+"""The four tasks of the course assignment (docs/seed.md), each in a few lines of jaxmb.
 
     python examples/seed_tasks.py
 
@@ -6,7 +6,7 @@
 2. Euler angles and Euler parameters of a rotation by pi/6 about y.
 3. The total derivatives C_dot and C_ddot of the seed's constraint system (eq. 11).
 4. Newton-Raphson for the r-phi system (eqs. 15-16) from r = 4, phi = pi/4.
-(``jaxmb demo`` prints the same with the seed's values beside them.)
+(``jaxmb demo`` prints the same with the report's values beside them.)
 """
 
 import jax
@@ -42,7 +42,7 @@ print("        C_ddot =", np.asarray(m3.constraints.C_ddot(q, q_dot, q_ddot, t))
 ref_dot, ref_ddot = jaxmb.models.seed_task3_closed_form(q, q_dot, q_ddot, t)
 err = max(np.max(np.abs(m3.constraints.C_dot(q, q_dot, t) - ref_dot)),
           np.max(np.abs(m3.constraints.C_ddot(q, q_dot, q_ddot, t) - ref_ddot)))
-print(f"        the hand-derived closed forms (with ERRATA.md's fix) agree to {err:.1e}")
+print(f"        the hand-derived closed forms (row 2 of C_ddot corrected) agree to {err:.1e}")
 
 # Task 4: Newton-Raphson for C1 = c^2 + h^2 - r^2, C2 = c tan(phi) - h (c = 3, h = 4)
 m4 = jaxmb.models.seed_task4()

@@ -3,7 +3,7 @@ an animation.
 
 Kept apart from :mod:`jaxmb.cli`, which registers the subcommand. Runs in float64 (the CLI
 enables ``jax_enable_x64`` for its own process). matplotlib is imported only for ``--plot`` and
-``--animate``. The loading, parameter, CSV, plot and animation helpers here serve ``jaxmb
+``--animate``. The loading, parameter, CSV, plot and animation functions here serve ``jaxmb
 simulate`` too (:mod:`jaxmb._cli_simulate`).
 """
 

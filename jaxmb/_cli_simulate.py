@@ -2,7 +2,7 @@
 a plot and an animation.
 
 Kept apart from :mod:`jaxmb.cli`, which registers the subcommand; it shares the model loading,
-parameter, CSV, plot and animation helpers of :mod:`jaxmb._cli_analyze`. Runs in float64 (the
+parameter, CSV, plot and animation functions of :mod:`jaxmb._cli_analyze`. Runs in float64 (the
 CLI enables ``jax_enable_x64`` for its own process). matplotlib is imported only for
 ``--plot`` and ``--animate``.
 """

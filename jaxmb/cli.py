@@ -1,7 +1,7 @@
 """The ``jaxmb`` command line.
 
-``jaxmb demo`` reproduces the seed assignment (all four tasks) through the library, then solves
-the seed's task 4 system from a large batch of random initial guesses. ``jaxmb analyze MODEL``
+``jaxmb demo`` works through the course assignment (all four tasks) with the library, then solves
+its task 4 system from a large batch of random initial guesses. ``jaxmb analyze MODEL``
 runs a kinematic analysis over time and writes a CSV and a plot (``jaxmb._cli_analyze``);
 ``jaxmb simulate MODEL`` integrates the motion of a model with mass
 (``jaxmb._cli_simulate``); both can animate models built from :mod:`jaxmb.mechanisms`. The
@@ -26,7 +26,7 @@ _DESCRIPTION = """\
 jaxmb: exact, batched, differentiable multibody kinematics from one constraint function.
 
 Commands:
-  demo     reproduce the seed assignment (Euler angles, Euler parameters, constraint
+  demo     work through the course assignment (Euler angles, Euler parameters, constraint
            derivatives, Newton-Raphson) and solve a batch of 100,000 initial guesses
   analyze  drive a mechanism through time: positions, velocities and accelerations to a
            CSV file, a plot and an animation, with a summary (and the time of any lock)
@@ -37,8 +37,8 @@ Run 'jaxmb COMMAND --help' for the options of a command.
 """
 
 _DEMO_DESCRIPTION = """\
-Reproduce the four tasks of the seed assignment (shared/seed, corrected by ERRATA.md) with
-the library, printing each result beside the seed's value, then solve the task 4 system
+Work through the four tasks of the course assignment with the library, printing each result
+beside the report's value (corrections: see docs/seed.md), then solve the task 4 system
 from a batch of random initial guesses and report how many converged, the distinct solutions
 they reached, and the time taken (compile time apart). Needs no arguments and no downloads.
 """
@@ -69,7 +69,7 @@ def _task1(rot):
     print(_indent(_fmt(A), "    "))
     seed = np.array([[0.1464, -0.8536, 0.5], [0.8536, -0.1464, -0.5], [0.5, 0.5, 0.7071]])
     err = np.max(np.abs(A - seed))
-    print(f"  seed report (4 decimals): max difference {err:.1e}  -> "
+    print(f"  report (4 decimals): max difference {err:.1e}  -> "
           f"{'agrees' if err < 5e-5 else 'DISAGREES'} to the printed digits")
 
 
@@ -81,21 +81,21 @@ def _task2(rot):
     p_back = np.asarray(rot.matrix_to_euler_parameters(A))
     print("  Z-X-Z Euler angles, matrix_to_euler(A, seq='ZXZ'):")
     print(f"    {_fmt(angles)}  rad")
-    print(f"    = [pi/2, pi/6, -pi/2] (seed: [pi/2, pi/6, -pi/2], correct); max difference "
+    print(f"    = [pi/2, pi/6, -pi/2] (report: [pi/2, pi/6, -pi/2], correct); max difference "
           f"{np.max(np.abs(angles - [np.pi / 2, np.pi / 6, -np.pi / 2])):.1e}")
     print("  Euler parameters p = [e0, e1, e2, e3] (scalar first),")
     print("  axis_angle_to_euler_parameters([0, 1, 0], pi/6):")
     print(f"    {_fmt(p)}")
     print(f"  from the matrix, matrix_to_euler_parameters(A): {_fmt(p_back)}")
-    print("  seed report prints [0.965, 0, 0.25, 0], and its eq. (10) writes e3 with cos: both")
-    print("  are wrong (ERRATA.md). Correct: [cos(pi/12), 0, sin(pi/12), 0] "
+    print("  the report prints [0.965, 0, 0.25, 0], and its eq. (10) writes e3 with cos: both")
+    print("  are wrong (see docs/seed.md). Correct: [cos(pi/12), 0, sin(pi/12), 0] "
           f"= [{np.cos(np.pi / 12):.5f}, 0, {np.sin(np.pi / 12):.5f}, 0]")
 
 
 def _task3(jnp):
     from . import models
 
-    _heading("Task 3: total derivatives C_dot and C_ddot of the seed's system (eq. 11)")
+    _heading("Task 3: total derivatives C_dot and C_ddot of the system of eq. 11")
     m = models.seed_task3()
     cons = m.constraints
     q = np.array([1.2, 0.7, 2.5, 0.3, 0.4, 0.5])
@@ -111,11 +111,11 @@ def _task3(jnp):
     c_ddot = np.asarray(cons.C_ddot(jnp.asarray(q), jnp.asarray(q_dot), jnp.asarray(q_ddot), t))
     ref_dot, ref_ddot = models.seed_task3_closed_form(q, q_dot, q_ddot, t)
     for label, ours, ref in (("C_dot ", c_dot, ref_dot), ("C_ddot", c_ddot, ref_ddot)):
-        print(f"  {label}   jaxmb (autodiff)        seed closed form        difference")
+        print(f"  {label}   jaxmb (autodiff)      report closed form        difference")
         for i in range(3):
             print(f"    row {i + 1}  {ours[i]: .15e}  {ref[i]: .15e}  {ours[i] - ref[i]: .1e}")
-    print("  C_ddot row 2 uses the corrected closed form: the seed report's row 2 has a stray")
-    print("  parenthesis (ERRATA.md). Rows 1 and 3, and all of C_dot, are as printed.")
+    print("  C_ddot row 2 uses the corrected closed form: the report's row 2 has a stray")
+    print("  parenthesis (see docs/seed.md). Rows 1 and 3, and all of C_dot, are as printed.")
 
 
 def _task4(jaxmb):
@@ -128,7 +128,7 @@ def _task4(jaxmb):
     print(f"    phi = {phi:.6f} rad   (atan(4/3) = {np.arctan(4 / 3):.6f})")
     print(f"    status {jaxmb.Status(int(sol.status)).name}, {int(sol.iterations)} iterations, "
           f"max|C| = {float(sol.residual_norm):.1e}")
-    print("  seed report: r = 5 m, phi = 0.9273 rad (correct)")
+    print("  report: r = 5 m, phi = 0.9273 rad (correct)")
 
 
 def _batched(jaxmb, batch, seed):
@@ -182,7 +182,7 @@ def _demo(args):
     import jaxmb
     from jaxmb import rotations as rot
 
-    print("jaxmb demo: the seed assignment (shared/seed), computed by the library")
+    print("jaxmb demo: the course assignment, computed by the library")
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64")
     _task1(rot)
     _task2(rot)
@@ -201,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    demo = sub.add_parser("demo", help="reproduce the seed assignment and a batched solve",
+    demo = sub.add_parser("demo", help="work through the course assignment and a batched solve",
                           description=_DEMO_DESCRIPTION,
                           formatter_class=argparse.RawDescriptionHelpFormatter)
     demo.add_argument("--batch", type=_positive_int, default=100_000,

@@ -664,11 +664,12 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
       devices: ``None`` (one device), ``"all"`` or a list of devices: the trajectories are
         spread over them with ``jax.shard_map`` (padded to a multiple of the device count).
         On CPU devices each device runs its trajectories one after another.
-      The other options are those of :func:`simulate`.
 
     Returns:
       :class:`Simulation` whose fields have the batch as their leading axis. Each trajectory
       has its own steps and statuses: a NaN parameter set fails alone.
+
+    ``dyn``, ``rtol``, ``atol``, ``max_steps`` and ``redundant`` are those of :func:`simulate`.
     """
     dyn = _as_dynamics(dyn)
     mesh, _ = resolve_devices(devices, q0s)

@@ -481,11 +481,12 @@ def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_param
         removed. Results equal the single-device run's (statuses and lock times exactly; on
         CPU devices each device sweeps its trajectories one after another, so LAPACK sees one
         matrix per call, and the floats agree to a few ulps).
-      The other options are those of :func:`kinematic_analysis`.
 
     Returns:
       :class:`KinematicAnalysis` whose fields have the batch as their leading axis
       (``q`` of shape ``(B, N, n)``, ``lock_index`` of shape ``(B,)``, ...).
+
+    ``fn_or_cons`` and the remaining options are those of :func:`kinematic_analysis`.
     """
     cons = as_constraints(fn_or_cons)
     mesh, out_sharding = resolve_devices(devices, q0s)

@@ -20,7 +20,7 @@ Conventions (the same in every function of this module):
   ``[-pi/2, pi/2]`` for Tait-Bryan ones.
 * Gimbal lock (second angle 0 or pi for proper Euler, +-pi/2 for Tait-Bryan) leaves only the sum
   or difference of the first and third angles defined. The rule here is scipy's: **the third
-  angle is set to zero** and the first carries the whole rotation. No warning is issued; pass
+  angle is set to zero** and the first carries the whole rotation. No warning is raised; pass
   ``return_gimbal_lock=True`` to get a boolean flag.
 
 Every function takes a single instance and broadcasts over leading batch axes (``...``); it
@@ -95,7 +95,7 @@ _RATE_SINGULAR_EPS_FACTOR = 32.0
 
 
 # --------------------------------------------------------------------------------------------
-# Argument checking and small numerical helpers
+# Argument checking and small numerical functions
 # --------------------------------------------------------------------------------------------
 
 

@@ -77,7 +77,7 @@ def installed_command(tmp_path_factory):
 def test_csv_and_plot_of_the_slider_crank(tmp_path, capsys):
     out, png = tmp_path / "out.csv", tmp_path / "out.png"
     # 200 steps over 1 s: the time grid of tests/test_kinematics.py, so the sweep compiled
-    # there is reused when both files run in one session
+    # there is reused when both files run in one pytest process
     rc = cli.main(["analyze", "slider-crank", "--t-end", "1", "--steps", "200",
                    "--csv", str(out), "--plot", str(png), "--coords", "x3", "theta2"])
     assert rc == 0

@@ -276,7 +276,7 @@ class Case:
 
 @functools.cache
 def _make_case(name):
-    """Random states and the sympy reference of one system, built once per session."""
+    """Random states and the sympy reference of one system, built once per test run."""
     system = SYSTEMS[name]
     rng = np.random.default_rng(zlib.crc32(system.name.encode()))
     b = _BATCH
@@ -509,7 +509,7 @@ def test_derivatives_wrt_state_and_time(name):
 
 
 # ---------------------------------------------------------------------------------------------
-# the seed's task 3 as the report wrote it (with the errata's correction of C_ddot row 2)
+# the seed's task 3 as the report wrote it (with the correction of C_ddot row 2)
 
 
 def _seed_report(q, qd, qdd, t):

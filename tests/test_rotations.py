@@ -36,14 +36,14 @@ from jaxmb import rotations as rot
 
 # Tolerances, float64 unless named otherwise.
 TOL_MATRIX = 1e-12  # matrices and Euler parameters vs scipy: both are a few eps from exact
-TOL_ROUND_TRIP = 1e-10  # target of the issue; observed errors are ~1e-15
+TOL_ROUND_TRIP = 1e-10  # the required accuracy; observed errors are ~1e-15
 # Angles vs scipy on uniform samples: the angles' condition number grows like 1 / sin(middle)
 # (Tait-Bryan: 1 / cos) and the closest of 10,000 uniform samples to lock has it ~1e3..1e4.
 TOL_ANGLES = 1e-10
 TOL_FD = 1e-7  # central differences, h = 1e-6: truncation ~1e-12, rounding ~1e-10
 TOL32 = 2e-5  # float32 results vs float64 ones: ~100 float32 eps
 
-# Random samples per sequence and per special-set sampler (the issue asks for >= 10,000). One
+# Random samples per sequence and per special-set sampler (at least 10,000). One
 # batch size throughout, so each kernel compiles once for it.
 N = 10_000
 BATCH = (3, 1, 2, 1)  # the nested batch shape used by the transformation tests
@@ -222,7 +222,7 @@ def test_canonical_sign_at_pi():
         np.testing.assert_allclose(p, to_scalar_first(ref.as_quat(canonical=True)), atol=1e-15)
 
 
-def test_scipy_quaternion_helpers(rng):
+def test_scipy_quaternion_conversions(rng):
     ref = uniform_rotations(rng, N)
     q_xyzw = ref.as_quat()
     p = rot.from_scipy_quat(q_xyzw)

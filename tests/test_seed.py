@@ -1,7 +1,7 @@
 """The four tasks of the seed assignment, each against an independent reference.
 
 Tasks 1-2: scipy.spatial.transform.Rotation. Task 3: sympy. Task 4: a plain NumPy Newton loop
-with a hand-written Jacobian. The values in ERRATA.md are checked too.
+with a hand-written Jacobian. The corrected values (docs/seed.md) are checked too.
 """
 
 import numpy as np
@@ -30,7 +30,7 @@ def test_task2_euler_angles_and_parameters():
     x, y, z, w = ref.as_quat()  # scipy: scalar last
     np.testing.assert_allclose(p, [w, x, y, z], atol=TOL64)
     np.testing.assert_allclose(p, [np.cos(np.pi / 12), 0, np.sin(np.pi / 12), 0], atol=TOL64)
-    np.testing.assert_allclose(p[[0, 2]], [0.96593, 0.25882], atol=5e-6)  # ERRATA.md
+    np.testing.assert_allclose(p[[0, 2]], [0.96593, 0.25882], atol=5e-6)  # the corrected value
 
     A = np.asarray(rot.euler_parameters_to_matrix(p))
     np.testing.assert_allclose(A, ref.as_matrix(), atol=TOL64)
@@ -95,7 +95,7 @@ def test_task4_matches_plain_numpy_newton():
     ref_q, ref_k = _numpy_newton_task4(m.q0)
     sol = jaxmb.solve(m.constraints, m.q0, params=m.params, atol=1e-12, rtol=0.0)
     assert int(sol.status) == jaxmb.Status.CONVERGED
-    assert int(sol.iterations) == ref_k == 5  # ERRATA.md: 5 iterations to 1e-12
+    assert int(sol.iterations) == ref_k == 5  # 5 iterations to 1e-12
     np.testing.assert_allclose(np.asarray(sol.q), ref_q, atol=TOL64)
     np.testing.assert_allclose(np.asarray(sol.q), [5.0, np.arctan(4 / 3)], atol=TOL64)
     # default tolerances reach the same point

@@ -1,4 +1,4 @@
-"""The systems of the seed assignment (``shared/seed``), as jaxmb models."""
+"""The systems of the course assignment jaxmb started from (see docs/seed.md), as models."""
 
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def seed_task4(c: float = 3.0, h: float = 4.0) -> Model:
 
 
 def seed_task3_closed_form(q, q_dot, q_ddot, t):
-    """The seed report's hand-derived C_dot and C_ddot of task 3, with ERRATA.md's correction.
+    """The report's hand-derived C_dot and C_ddot of task 3, with row 2 of C_ddot corrected.
 
     Row 2 of C_ddot is the corrected form (the report prints a stray parenthesis there).
     NumPy, float64; a reference to compare the autodiff terms with, not used by the engine.

@@ -7,15 +7,13 @@ structural pattern of C_q read from the program of C, and how the constraints di
 ``solve``, ``solve_batch`` (traced or not), ``kinematic_analysis`` and the dynamics all call
 it.
 
-========================  =========================================================  ==========
-solver                    for                                                        name
-========================  =========================================================  ==========
-:class:`LeastSquares`     non-square systems: least squares or minimum norm (SVD)    "lstsq"
-:class:`Banded`           C_q banded after reordering (chains of bodies), n >= 16    "band"
-:class:`BlockTriangular`  C_q block triangular with small blocks (mechanisms)         "btf"
-:class:`SmallDense`       square n <= 4 without such structure                       "gauss"
-:class:`DenseLU`          everything else                                            "lu"
-========================  =========================================================  ==========
+| solver | for | name |
+| --- | --- | --- |
+| `LeastSquares` | non-square systems: least squares or minimum norm (SVD) | "lstsq" |
+| `Banded` | C_q banded after reordering (chains of bodies), n >= 16 | "band" |
+| `BlockTriangular` | C_q block triangular with small blocks (mechanisms) | "btf" |
+| `SmallDense` | square n <= 4 without such structure | "gauss" |
+| `DenseLU` | everything else | "lu" |
 
 To add a solver: write a :class:`StepSolver` subclass (``linearize`` and ``solve``) and add
 one line to :func:`select`'s list of candidates.
