@@ -46,7 +46,7 @@ def _task4_guesses(B, rng):
     return np.column_stack([rng.uniform(-10, 10, B), rng.uniform(-np.pi, np.pi, B)])
 
 
-# ------------------------------------------------------------------ planar point helpers
+# ------------------------------------------------------------------ planar points
 
 
 def _point(q, body, s):

@@ -21,7 +21,7 @@ of guesses at which max|C| <= 1e-9 and the solver itself reported success. Compi
 first call) is reported apart from run time (best of --repeats runs, block_until_ready).
 
 Usage:
-  python benchmarks/newton.py                 # the four problems of the speed issue
+  python benchmarks/newton.py                 # all four problems
   python benchmarks/newton.py --quick         # small batches, a minute or so
   python benchmarks/newton.py --problems seed_task4 --batch 1000000
 Writes benchmarks/results/newton.json and newton.md (override with --out).
@@ -320,7 +320,8 @@ def markdown(results, device):
         def ratio(a, b, peers=r["peers"]):
             if a not in peers or b not in peers:
                 return ""
-            return f"{peers[a]['solves_per_s'] / peers[b]['solves_per_s']:.1f}x"
+            x = peers[a]['solves_per_s'] / peers[b]['solves_per_s']
+            return f"{x:.2f}x" if x < 1 else f"{x:.1f}x"  # 0.46x must not print as 0.5x
 
         lines.append(f"| {r['problem']} | {r['n']} | {r['batch']:,} | " + " | ".join(cells)
                      + "".join(f" | {ratio(j, p)}" for j, p in pairs) + " |")

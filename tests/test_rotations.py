@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _rotation_helpers import (
+from _rotation_refs import (
     SEQS,
     angle_diff,
     fd_jacobian,

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _solve_helpers import assert_agrees_with_lu, assert_single_solve_and_gradient
+from _solve_checks import assert_agrees_with_lu, assert_single_solve_and_gradient
 
 import jaxmb
 from jaxmb import Status, solvers

@@ -95,12 +95,21 @@ def _run_queues(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, r
         report(0, 1, 1, state.status)
 
 
+def _lanes(idx):
+    """``idx`` (sorted lane numbers) as a slice when it is a contiguous run: slicing copies
+    nothing, fancy indexing copies every lane."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 def _gather(state, idx, size):
     """The lanes idx of the host state as one chunk of ``size`` lanes (padding inactive)."""
     pad = size - idx.size
+    sel = _lanes(idx)
 
     def take(a):
-        x = a[idx]
+        x = a[sel]
         return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
 
     chunk = jax.tree_util.tree_map(take, state)
@@ -111,9 +120,10 @@ def _gather(state, idx, size):
 
 
 def _scatter(state, idx, out):
+    sel = _lanes(idx)
     for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out),
                     strict=True):
-        a[idx] = np.asarray(b)[: idx.size]
+        a[sel] = np.asarray(b)[: idx.size]
 
 
 def run_batch(cons, solver, opts, q0s, t, params, atol, rtol, lanes, mesh, progress):

@@ -133,7 +133,17 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
     if linear_solver not in LINEAR_SOLVERS:
         raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got "
                          f"{linear_solver!r}")
-    m = jax.eval_shape(lambda q_: cons._call(q_, t, params), q).shape[0]
+    leaves, tree = jax.tree_util.tree_flatten((q, t, params))
+    # cached: tracing C for its shape costs a solve_batch call 1-20 ms
+    return _select(cons, tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves),
+                   linear_solver, per_matrix)
+
+
+@functools.lru_cache(maxsize=256)
+def _select(cons, tree, avals, linear_solver, per_matrix):
+    q, t, params = jax.tree_util.tree_unflatten(
+        tree, [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in avals])
+    m = jax.eval_shape(lambda q_, t_, p_: cons._call(q_, t_, p_), q, t, params).shape[0]
     n = q.shape[-1]
     mode = cons._jacobian_mode(m, n)
     if m != n or linear_solver == "lstsq":
@@ -142,7 +152,7 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
                              f"m={m} equations for n={n} coordinates: use 'auto' or 'lstsq'")
         return LeastSquares(m, n, mode)
     if linear_solver != "lu" and n > 0:
-        s = structure(cons, q, t, params)
+        s = _structure(cons, tree, avals)
         for name, build in _SQUARE:
             if linear_solver in ("auto", name):
                 solver = build(s, mode, linear_solver == name)
