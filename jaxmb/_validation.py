@@ -58,8 +58,8 @@ def batch_of_coordinates(q0s, name="q0s"):
             raise TypeError(f"{name} must be a real floating-point array, got dtype "
                             f"{q0s.dtype}")
         if not np.issubdtype(q0s.dtype, np.floating):
-            q0s = q0s.astype(np.asarray(jnp.zeros((), jnp.result_type(float))).dtype)
-        q0s = q0s.astype(np.asarray(jnp.zeros((), q0s.dtype)).dtype, copy=False)
+            q0s = q0s.astype(jax.dtypes.canonicalize_dtype(np.float64))
+        q0s = q0s.astype(jax.dtypes.canonicalize_dtype(q0s.dtype), copy=False)
     if q0s.ndim != 2:
         raise ValueError(f"{name} must have shape (B, n), one configuration per row, got "
                          f"shape {q0s.shape}")
@@ -75,7 +75,11 @@ def like(v, q, name):
 
 
 def time_scalar(t, dtype, name="t"):
-    """A time: a scalar array in ``dtype`` (so tangents along t match q's precision)."""
+    """A time: a scalar array in ``dtype`` (so tangents along t match q's precision); a NumPy
+    scalar for a concrete number (no eager JAX operation, which costs a compile per dtype in
+    a fresh process)."""
+    if isinstance(t, (int, float, np.integer, np.floating)) and not isinstance(t, bool):
+        return np.asarray(t, jax.dtypes.canonicalize_dtype(dtype))
     t = float_array(t, name)
     if t.ndim != 0:
         raise ValueError(f"{name} must be a scalar (shape ()), got an array of shape {t.shape}")

@@ -86,7 +86,9 @@ def resolve_tolerances(dtype, atol, rtol):
     da, dr = default_tolerances(dtype)
     atol = da if atol is None else atol
     rtol = dr if rtol is None else rtol
-    return jnp.asarray(atol, dtype), jnp.asarray(rtol, dtype)
+    if isinstance(atol, jax.core.Tracer) or isinstance(rtol, jax.core.Tracer):
+        return jnp.asarray(atol, dtype), jnp.asarray(rtol, dtype)
+    return np.asarray(atol, dtype), np.asarray(rtol, dtype)  # no eager JAX operation
 
 
 def _inf_norm(x):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import solvers
 from .._compile import kernel_jit
@@ -34,6 +35,16 @@ from ._sharding import resolve_devices
 from ._types import HANDOFF, Solution, Status
 
 __all__ = ["options", "solve", "solve_batch"]
+
+
+def _on_device(x):
+    """A parameter as a JAX array, as ``jnp.asarray`` gives it, but by a transfer: an eager
+    ``jnp.asarray`` compiles a conversion per shape and dtype in a fresh process (20 ms each)."""
+    if isinstance(x, jax.Array):
+        return x
+    if isinstance(x, (bool, int, float, complex)):
+        return jax.device_put(x)  # a Python number stays weakly typed, as jnp.asarray keeps it
+    return jax.device_put(np.asarray(x))
 
 
 def _solution(cons, st, t, params) -> Solution:
@@ -161,7 +172,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
         return _batch_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
     dtype = q0s.dtype
     atol, rtol = resolve_tolerances(dtype, atol, rtol)
-    params = jax.tree_util.tree_map(jnp.asarray, params)
+    params = jax.tree_util.tree_map(_on_device, params)
     solver = solvers.select(cons, jax.ShapeDtypeStruct((n,), dtype), t, params,
                             linear_solver)
     if chunk_size is None:
@@ -174,7 +185,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
         q_sharding, lane_sharding = out_sharding
         return Solution(jax.device_put(fields[0], q_sharding),
                         *(jax.device_put(f, lane_sharding) for f in fields[1:]))
-    return Solution(*(jnp.asarray(f) for f in fields))
+    return Solution(*(jax.device_put(f) for f in fields))
 
 
 solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
