@@ -112,7 +112,7 @@ for name, (model, guesses, opts) in cases.items():
     q0s = guesses(B)
     q0s[7] = np.nan  # a bad guess in the middle of a shard
     ref = jaxmb.solve_batch(model.constraints, q0s, 0.1, model.params, chunk_size=64, **opts)
-    for devices in ("all", jax.devices()[:2], jax.devices()[1:4]):
+    for devices in ("all", jax.devices()[1:4]):  # 4 devices, and 3 that B does not divide
         got = jaxmb.solve_batch(
             model.constraints, q0s, 0.1, model.params, chunk_size=64, devices=devices, **opts
         )
