@@ -243,11 +243,17 @@ def _is_redundant(dyn, q, t, params, redundant):
         return bool(redundant)
     if is_traced(q, t, params):
         return False
-    J = np.asarray(dyn.constraints.C_q(q, t, params))
+    J = np.asarray(_constraint_jacobian(dyn.constraints, q, t, params))
     if not J.size or not np.all(np.isfinite(J)):
         return False
     s = np.linalg.svd(J, compute_uv=False)
     return bool(np.sum(s > max(J.shape) * np.finfo(J.dtype).eps * s[0]) < J.shape[0])
+
+
+@kernel_jit(static_argnames=("cons",))
+def _constraint_jacobian(cons, q, t, params):
+    # compiled: evaluated eagerly, C_q cost every simulate call 80 ms of Python dispatch
+    return cons.C_q(q, t, params)
 
 
 def forward_accelerations(dyn: Dynamics, q, q_dot, t=0.0, params=None, *,
