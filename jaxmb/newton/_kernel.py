@@ -150,6 +150,7 @@ def _lane_update(f, opts: Options, st: State, r, rnorm, r_finite, tol, dq, singu
     (possibly new) q, its max-norm and finiteness.
     """
     q = st.q
+    active = st.status == RUNNING  # a finished lane keeps every field as it is
     converged = r_finite & (rnorm <= tol)
     out_of_iters = st.k >= opts.max_iter
     q_new = _backtrack(f, q, r, dq) if opts.damped else q + dq
@@ -158,7 +159,7 @@ def _lane_update(f, opts: Options, st: State, r, rnorm, r_finite, tol, dq, singu
     # C at q_{k+1} decides at once whether q_{k+1} solves, with the tolerance of C_q at q_k,
     # so the pass that finishes a lane needs no further Jacobian.
     conv_new = rnorm_new <= tol
-    wants_step = r_finite & ~converged & ~out_of_iters
+    wants_step = active & r_finite & ~converged & ~out_of_iters
     tried = wants_step & j_finite & ~singular
     stepped = tried & step_ok
     status = jnp.select(
@@ -166,17 +167,19 @@ def _lane_update(f, opts: Options, st: State, r, rnorm, r_finite, tol, dq, singu
         [Status.NONFINITE, Status.CONVERGED, Status.MAX_ITERATIONS, Status.NONFINITE,
          Status.SINGULAR_JACOBIAN, Status.NONFINITE, Status.CONVERGED],
         RUNNING).astype(jnp.int32)
+    status = jnp.where(active, status, st.status)
     # q_k is returned when C is not finite at q_k (only q0 can be: a later iterate with a
     # non-finite C is never accepted) or C_q is not finite there: then q_{k-1}, the last
     # iterate where both were finite, goes back, with its residual norm (inf for q0).
-    bad_here = ~r_finite | (wants_step & ~j_finite)
+    bad_here = active & (~r_finite | (wants_step & ~j_finite))
     new = st._replace(
         q=jnp.where(stepped, q_new, jnp.where(bad_here, st.q_prev, q)),
         q_prev=jnp.where(stepped, q, st.q_prev),
         k=st.k + tried.astype(jnp.int32),  # a step into non-finite C counts as taken
         status=status,
         residual_norm=jnp.where(stepped, rnorm_new,
-                                jnp.where(r_finite & ~bad_here, rnorm, st.residual_norm)),
+                                jnp.where(active & r_finite & ~bad_here, rnorm,
+                                          st.residual_norm)),
         step_norm=jnp.where(tried, _inf_norm(dq), st.step_norm),
     )
     return new, jnp.where(stepped, r_new, r), jnp.where(stepped, rnorm_new, rnorm), \
@@ -203,14 +206,15 @@ def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
     if opts.method != "handoff":
         return new, r2, rn2, rf2
     watch = st.extra
-    better = r_finite & (rnorm < watch.best_norm)
-    since = jnp.where(better, 0, watch.since + 1)
+    active = st.status == RUNNING
+    better = active & r_finite & (rnorm < watch.best_norm)
+    since = jnp.where(better, 0, jnp.where(active, watch.since + 1, watch.since))
     # a singular C_q, a step out of the domain of C (C and C_q were finite at q_k), no
     # progress for STALL passes, or NEWTON_PASSES without converging
     step_failed = (new.status == Status.NONFINITE) & r_finite & lin.finite
     running = new.status == RUNNING
-    hand = ((new.status == Status.SINGULAR_JACOBIAN) | step_failed
-            | (running & ((since >= STALL) | (new.k >= NEWTON_PASSES))))
+    hand = active & ((new.status == Status.SINGULAR_JACOBIAN) | step_failed
+                     | (running & ((since >= STALL) | (new.k >= NEWTON_PASSES))))
     return new._replace(status=jnp.where(hand, HANDOFF, new.status),
                         extra=Watch(jnp.where(better, rnorm, watch.best_norm), since)), \
         r2, rn2, rf2
@@ -247,9 +251,11 @@ def _pass(f, solver, opts, tolerance, carry):
     carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
     if opts.method == "lm":
         new = lm_pass(f, solver.mode, opts, *carry, tolerance)
-    else:
-        new = _newton_pass(f, solver, opts, *carry, tolerance)
-    return _where_lanes(active, new, (st, r, rnorm, r_finite))
+        return _where_lanes(active, new, (st, r, rnorm, r_finite))
+    # a Newton pass leaves a finished lane as it is by itself (no second masking), except the
+    # residual, zeroed above where not finite
+    new, r2, rn2, rf2 = _newton_pass(f, solver, opts, *carry, tolerance)
+    return new, jnp.where(active[:, None], r2, r), rn2, rf2
 
 
 def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
