@@ -398,6 +398,30 @@ def _range(v):
     return f"{v.min():>11.5g} ..{v.max():>11.5g}" if v.size else f"{'(none)':>24}"
 
 
+def model_coordinates(model):
+    """(coordinate names, q0 as float64) of a model, checked against each other."""
+    names = [str(n) for n in model.coordinate_names]
+    q0 = np.asarray(model.q0, dtype=np.float64)
+    if q0.shape != (len(names),):
+        raise CliError(f"the model's q0 has shape {q0.shape} but it names {len(names)} "
+                       f"coordinates")
+    return names, q0
+
+
+def check_outputs(args, names, model, label, animated_names):
+    """The output options that ``analyze`` and ``simulate`` share: --coords, --plot and
+    --animate, checked before anything runs."""
+    if args.coords:
+        unknown = [c for c in args.coords if c not in names]
+        if unknown:
+            raise CliError(f"--coords: unknown coordinate(s) {', '.join(unknown)}; the model "
+                           f"has {', '.join(names)}")
+    if args.plot and not args.plot.lower().endswith(".png"):
+        raise CliError(f"--plot writes a PNG: give a file name ending in .png, got "
+                       f"{args.plot!r}")
+    check_animation(args.animate, model, label, animated_names)
+
+
 # --------------------------------------------------------------------------------------------
 # the command
 
@@ -417,11 +441,7 @@ def _run(args) -> int:
     import jaxmb
 
     model, label = load_model(args.model)
-    names = [str(n) for n in model.coordinate_names]
-    q0 = np.asarray(model.q0, dtype=np.float64)
-    if q0.shape != (len(names),):
-        raise CliError(f"the model's q0 has shape {q0.shape} but it names {len(names)} "
-                       f"coordinates")
+    names, q0 = model_coordinates(model)
     params = _override(model.params, args.param)
     if args.t_end is None:
         t_end, why = _default_t_end(params)
@@ -431,15 +451,7 @@ def _run(args) -> int:
         raise CliError(f"the time span must be finite and nonzero, got {args.t_start} .. "
                        f"{t_end}")
     chosen = args.coords
-    if chosen:
-        unknown = [c for c in chosen if c not in names]
-        if unknown:
-            raise CliError(f"--coords: unknown coordinate(s) {', '.join(unknown)}; the model "
-                           f"has {', '.join(names)}")
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise CliError(f"--plot writes a PNG: give a file name ending in .png, got "
-                       f"{args.plot!r}")
-    check_animation(args.animate, model, label, ANIMATED_NAMES)
+    check_outputs(args, names, model, label, ANIMATED_NAMES)
     times = np.linspace(args.t_start, t_end, args.steps + 1)
 
     print(f"jaxmb analyze: {label}" + (f" ({model.description})"

@@ -25,10 +25,11 @@ from ._cli_analyze import (
     _range,
     add_animation_arguments,
     add_cache_argument,
-    check_animation,
+    check_outputs,
     float_above,
     int_at_least,
     load_model,
+    model_coordinates,
     plot,
     write_animation,
     write_csv,
@@ -197,11 +198,7 @@ def _run(args) -> int:
     import jaxmb
 
     model, label = load_dynamic_model(args.model)
-    names = [str(n) for n in model.coordinate_names]
-    q0 = np.asarray(model.q0, dtype=np.float64)
-    if q0.shape != (len(names),):
-        raise CliError(f"the model's q0 has shape {q0.shape} but it names {len(names)} "
-                       f"coordinates")
+    names, q0 = model_coordinates(model)
     q_dot0 = np.zeros_like(q0) if model.q_dot0 is None else np.asarray(model.q_dot0,
                                                                           dtype=np.float64)
     if q_dot0.shape != q0.shape:
@@ -213,15 +210,7 @@ def _run(args) -> int:
         raise CliError(f"the time span must be finite and run forward (--t-end after "
                        f"--t-start), got {args.t_start} .. {t_end}")
     chosen = args.coords
-    if chosen:
-        unknown = [c for c in chosen if c not in names]
-        if unknown:
-            raise CliError(f"--coords: unknown coordinate(s) {', '.join(unknown)}; the model "
-                           f"has {', '.join(names)}")
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise CliError(f"--plot writes a PNG: give a file name ending in .png, got "
-                       f"{args.plot!r}")
-    check_animation(args.animate, model, label, ANIMATED_NAMES)
+    check_outputs(args, names, model, label, ANIMATED_NAMES)
     times = np.linspace(args.t_start, t_end, args.steps + 1)
     dyn = model.dynamics
 

@@ -20,8 +20,6 @@ adaptive Runge-Kutta pair, projecting onto the constraints after every step.
 from __future__ import annotations
 
 import enum
-import inspect
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -41,8 +39,9 @@ from ._validation import (
     positive_int,
     time_scalar,
 )
+from .constraints import _arity as constraints_arity
 from .constraints import as_constraints
-from .newton._sharding import BATCH_AXIS, resolve_devices
+from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
 
 __all__ = ["Dynamics", "DynamicsStatus", "Simulation", "consistent_initial_state",
@@ -103,17 +102,10 @@ _MESSAGES = {
 def _arity(fn, what, counts):
     """Check that ``fn`` takes one of the positional-argument ``counts``; return how many
     it takes with params (the larger count) or without."""
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):
+    arity = constraints_arity(fn)
+    if arity is None:
         return None
-    lo = hi = 0
-    for p in sig.parameters.values():
-        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD):
-            hi += 1
-            lo += p.default is p.empty
-        elif p.kind is p.VAR_POSITIONAL:
-            hi = math.inf
+    lo, hi, _, sig = arity
     if not any(lo <= c <= hi for c in counts):
         names = " or ".join(f"{what}({', '.join(a)})" for a in counts.values())
         raise TypeError(f"{what} must take {names}; {getattr(fn, '__name__', fn)}{sig} does not")
@@ -688,29 +680,20 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
     _, _, _, times, max_steps = _check(dyn, q0s[0] if B else jnp.zeros(q0s.shape[1:]),
                                        q_dot0s[0] if B else jnp.zeros(q0s.shape[1:]), times,
                                        rtol, atol, max_steps)
-    params_axis = None
-    if batch_params:
-        params_axis = 0
-        bad = [jnp.shape(x) for x in jax.tree_util.tree_leaves(params)
-               if jnp.ndim(x) < 1 or jnp.shape(x)[0] != B]
-        if bad or params is None:
-            raise ValueError(f"batch_params=True needs every leaf of params to have a leading "
-                             f"axis of length B = {B}; got leaves of shapes {bad or 'none'}")
+    params_axis = batch_params_axis(params, B, batch_params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params) if batch_params and B else params
     redundant = _is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False
     args = (rtol, atol, max_steps, params_axis)
     if mesh is None or B == 0:
         return _batch_jit(dyn, redundant, q0s, q_dot0s, times, params, *args)
     D = mesh.devices.size
-    pad = (-B) % D
 
     def padded(x):
-        x = jnp.asarray(x)
-        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return pad_lanes(x, D)
 
     pp = jax.tree_util.tree_map(padded, params) if batch_params else params
     res = _sharded_jit(dyn, redundant, mesh, padded(q0s), padded(q_dot0s), times, pp, *args)
-    return jax.tree_util.tree_map(lambda a: a[:B], res) if pad else res
+    return jax.tree_util.tree_map(lambda a: a[:B], res) if B % D else res
 
 
 @kernel_jit(static_argnames=("dyn", "redundant", "mesh", "params_axis"))

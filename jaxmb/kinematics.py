@@ -38,7 +38,7 @@ from ._validation import (
 from .constraints import as_constraints
 from .newton._implicit import implicit
 from .newton._kernel import resolve_tolerances, run_phases
-from .newton._sharding import BATCH_AXIS, resolve_devices
+from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import options
 from .newton._types import Status
 
@@ -494,31 +494,22 @@ def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_param
     B = q0s.shape[0]
     times, opts, singular_tol = _check_options(q0s.dtype, times, atol, rtol, max_iter, method,
                                                damped, predictor, singular_tol)
-    params_axis = None
-    if batch_params:
-        params_axis = 0
-        bad = [jnp.shape(x) for x in jax.tree_util.tree_leaves(params)
-               if jnp.ndim(x) < 1 or jnp.shape(x)[0] != B]
-        if bad or params is None:
-            raise ValueError(f"batch_params=True needs every leaf of params to have a leading "
-                             f"axis of length B = {B}; got leaves of shapes {bad or 'none'}")
+    params_axis = batch_params_axis(params, B, batch_params)
     opts = (atol, rtol, opts, predictor, singular_tol)
     if mesh is None:
         return _analysis_batch_jit(cons, q0s, times, params, params_axis, *opts)
 
     D = mesh.devices.size
-    pad = (-B) % D
 
     def padded(x):
-        x = jnp.asarray(x)
-        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return pad_lanes(x, D)
 
     if B == 0:
         return _analysis_batch_jit(cons, q0s, times, params, params_axis, *opts)
     q0p = padded(q0s)
     pp = jax.tree_util.tree_map(padded, params) if params_axis == 0 else params
     res = _analysis_sharded_jit(cons, mesh, q0p, times, pp, params_axis, *opts)
-    res = jax.tree_util.tree_map(lambda a: a[:B], res) if pad else res
+    res = jax.tree_util.tree_map(lambda a: a[:B], res) if B % D else res
     if out_sharding is not None:
         from jax.sharding import NamedSharding, PartitionSpec
 

@@ -4,13 +4,15 @@ the kernel on its share of a chunk, so no device waits for another's slowest lan
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._compile import kernel_jit
 from .._validation import is_traced
 from ._kernel import run_lanes, run_queue
 
-__all__ = ["BATCH_AXIS", "put_sharded", "queue_sharded", "resolve_devices", "segment_sharded"]
+__all__ = ["BATCH_AXIS", "batch_params_axis", "pad_lanes", "put_sharded", "queue_sharded",
+           "resolve_devices", "segment_sharded"]
 
 BATCH_AXIS = "batch"
 
@@ -54,6 +56,34 @@ def resolve_devices(devices, q0s):
     return Mesh(np.array(devs), (BATCH_AXIS,)), None
 
 
+def batch_params_axis(params, B, batch_params):
+    """The vmap axis of ``params`` for a batch of B: 0 when ``batch_params`` (every leaf must
+    then have a leading axis of length B), else None."""
+    if not batch_params:
+        return None
+    bad = [jnp.shape(x) for x in jax.tree_util.tree_leaves(params)
+           if jnp.ndim(x) < 1 or jnp.shape(x)[0] != B]
+    if bad or params is None:
+        raise ValueError(f"batch_params=True needs every leaf of params to have a leading "
+                         f"axis of length B = {B}; got leaves of shapes {bad or 'none'}")
+    return 0
+
+
+def pad_lanes(x, D):
+    """``x`` with its last row repeated until its leading axis divides by D devices."""
+    x = jnp.asarray(x)
+    pad = (-x.shape[0]) % D
+    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+
+def _local(solver, opts, mesh):
+    """The step solver and options each device runs inside ``shard_map`` (on CPU devices,
+    LAPACK one matrix per call)."""
+    platform = mesh.devices.flat[0].platform
+    return solver.sharded(platform), opts._replace(per_matrix=opts.per_matrix
+                                                   or platform == "cpu")
+
+
 def lane_spec(ndim):
     """The PartitionSpec of an array whose leading axis is the lanes."""
     from jax.sharding import PartitionSpec
@@ -73,9 +103,7 @@ def put_sharded(tree, mesh):
 def segment_sharded(cons, solver, opts, mesh, state, t, params, atol, rtol, exit_active):
     """:func:`run_lanes` on every device's share of the lanes, each device with its own loop."""
     specs = jax.tree_util.tree_map(lambda a: lane_spec(a.ndim), state)
-    platform = mesh.devices.flat[0].platform
-    local_solver = solver.sharded(platform)
-    local_opts = opts._replace(per_matrix=opts.per_matrix or platform == "cpu")
+    local_solver, local_opts = _local(solver, opts, mesh)
 
     def local(st):
         return run_lanes(cons, local_solver, local_opts, st, t, params, atol, rtol,
@@ -91,9 +119,7 @@ def queue_sharded(cons, solver, opts, mesh, queue, counts, t, params, atol, rtol
     """:func:`run_queue` on every device's share of the queue's rows (``counts``: the real
     rows of each share), each device with its own ``lanes`` lanes."""
     specs = jax.tree_util.tree_map(lambda a: lane_spec(a.ndim), queue)
-    platform = mesh.devices.flat[0].platform
-    local_solver = solver.sharded(platform)
-    local_opts = opts._replace(per_matrix=opts.per_matrix or platform == "cpu")
+    local_solver, local_opts = _local(solver, opts, mesh)
 
     def local(q, count):
         return run_queue(cons, local_solver, local_opts, q, count[0], t, params, atol, rtol,
