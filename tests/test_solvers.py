@@ -334,6 +334,52 @@ def test_rev_mode_entries_equal_fwd_mode(rng):
         np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-15)
 
 
+@pytest.mark.parametrize("index", [
+    np.array([0, 1, 2]), np.array([[3, 4], [7, 8]]), np.array([9, 0, 1, 5]),
+    np.array([1, 1, 2]), np.zeros((0,), int), np.zeros((2, 0), int),
+    np.arange(40) % 10,  # 4 runs
+    np.arange(10)[::-1].copy(),  # 10 runs of one
+    np.tile(np.arange(10)[::-2], 4),  # more runs than TAKE_MAX_RUNS: the gather
+], ids=lambda a: str(a.shape))
+def test_take_is_fancy_indexing_under_jit_and_grad(rng, index):
+    """solvers' static take (slices where the index has few runs) gives x[index] bit for bit,
+    under jit, and its gradient adds the cotangents back where they came from."""
+    from jaxmb.solvers._base import take
+
+    x = rng.normal(size=(10, 3))
+    expected = x[index]
+    np.testing.assert_array_equal(np.asarray(take(jnp.asarray(x), index)), expected)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda a: take(a, index))(x)), expected)
+    w = rng.normal(size=expected.shape)
+    g = jax.grad(lambda a: jnp.sum(take(a, index) * w))(jnp.asarray(x))
+    ref = np.zeros_like(x)
+    np.add.at(ref, index, w)
+    np.testing.assert_allclose(np.asarray(g), ref, rtol=1e-14, atol=0)
+
+
+def test_take_rejects_indices_out_of_range():
+    from jaxmb.solvers._base import take
+
+    x = jnp.zeros((4, 2))
+    for bad in (np.array([4]), np.array([0, -1])):
+        with pytest.raises(IndexError, match=r"\[0, 4\)"):
+            take(x, bad)
+
+
+def test_entries_of_a_mechanism_are_taken_without_a_gather():
+    """The slider-crank's Jacobian entries (23, in 10 runs of its jvps' outputs) come out as
+    slices: no gather in the compiled program that forms them."""
+    sc = jaxmb.models.slider_crank()
+    q = jnp.asarray(np.tile(sc.q0, (8, 1)))
+    solver = solvers.select(sc.constraints, q[0], 0.0, sc.params)
+    assert solver.name == "btf"
+    cons = sc.constraints
+    entries = jax.jit(lambda q_: solver.linearize(lambda x: cons(x, 0.0, sc.params), q_).data[0])
+    hlo = entries.lower(q).compile().as_text()
+    assert entries(q).shape == (23, 8)
+    assert " gather(" not in hlo
+
+
 # ------------------------------------------------------------------------------- selection
 
 

@@ -26,8 +26,10 @@ from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["Linearization", "StepSolver", "eliminate", "gauss", "pivot_is_small", "reciprocal",
+           "take",
            "row_norms"]
 
 
@@ -107,6 +109,38 @@ def pivot_is_small(pivot, n):
     """The shared singularity test: a pivot of the equilibrated matrix at most n * eps (a NaN
     pivot counts as small)."""
     return ~(jnp.abs(pivot) > n * jnp.finfo(pivot.dtype).eps)
+
+
+# above this many runs of consecutive indices, take() leaves the gather: the 10- and 30-link
+# loops' entries (33 and 103 runs) ran 5-10 % slower and compiled 4-10 times longer as slices
+TAKE_MAX_RUNS = 16
+
+
+def take(x, index):
+    """``x[index]`` along the first axis, for a static (NumPy) integer ``index`` of any shape.
+
+    Where ``index`` has at most ``TAKE_MAX_RUNS`` runs of consecutive indices, the result is
+    built from one slice of ``x`` per run, concatenated, instead of the gather that fancy
+    indexing lowers to. XLA:CPU fuses slices into what produces and what reads them, and it
+    does not fuse a gather: taking the slider-crank's 23 Jacobian entries from its jvps by a
+    gather made a Newton kernel run about a quarter slower. The values are the same bits.
+    Raises IndexError for an index outside ``[0, len(x))`` (a gather would clamp it).
+    """
+    index = np.asarray(index, np.int64)
+    flat = index.reshape(-1)
+    if flat.size and (flat.min() < 0 or flat.max() >= x.shape[0]):
+        raise IndexError(f"take: indices must lie in [0, {x.shape[0]}), got "
+                         f"{flat.min()}..{flat.max()}")
+    if not flat.size:
+        return jnp.zeros(index.shape + x.shape[1:], x.dtype)
+    starts = np.flatnonzero(np.diff(flat, prepend=flat[0] - 2) != 1)  # where each run begins
+    if starts.size > TAKE_MAX_RUNS:
+        return x[index]
+    ends = np.append(starts[1:], flat.size)
+    pieces = [jax.lax.slice_in_dim(x, int(flat[a]), int(flat[b - 1]) + 1)
+              for a, b in zip(starts, ends, strict=True)]
+    out = pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces)
+    return out.reshape(index.shape + x.shape[1:])
 
 
 UNROLL_MAX_K = 4  # up to here the list form below; above, gauss on arrays (see eliminate)

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._base import Linearization, StepSolver, reciprocal, row_norms
+from ._base import Linearization, StepSolver, reciprocal, row_norms, take
 from ._ordering import entries
 
 __all__ = ["PatternSolver"]
@@ -48,7 +48,8 @@ class PatternSolver(StepSolver):
                                 out_axes=1)(seeds)
 
             T = jax.vmap(lane, out_axes=-1)(q)  # (m, colours, B)
-            E = T[lay.rows, lay.colour[lay.cols]]
+            E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), lay.rows * lay.count
+                     + lay.colour[lay.cols])
         else:
             seeds = np.zeros((self.m, lay.count))
             seeds[np.arange(self.m), lay.colour] = 1.0
@@ -59,7 +60,8 @@ class PatternSolver(StepSolver):
                 return jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
 
             T = jax.vmap(lane, out_axes=-1)(q)  # (n, colours, B)
-            E = T[lay.cols, lay.colour[lay.rows]]
+            E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), lay.cols * lay.count
+                     + lay.colour[lay.rows])
         absE = jnp.concatenate([jnp.abs(E), jnp.zeros((1,) + E.shape[1:], dtype)])
         row_sum, row_max = row_norms(absE[lay.by_row], axis=1)  # (m, B) each
         finite = jnp.all(jnp.isfinite(row_sum), axis=0)
