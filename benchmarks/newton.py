@@ -20,7 +20,8 @@ Peers, all held to the same stopping rule (max|C| <= 1e-10) and at most 50 itera
 
 Every guess's result is checked independently with the NumPy residual; "conv" is the fraction
 of guesses at which max|C| <= 1e-9 and the solver itself reported success. Compile time (the
-first call) is reported apart from run time (best of --repeats runs, block_until_ready).
+first call) is reported apart from run time: the best of --repeats runs (block_until_ready),
+the peers' runs taking turns, so that a change of machine load hits them alike.
 
 Usage:
   python benchmarks/newton.py                 # all four problems
@@ -232,6 +233,8 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
     q0s = prob.guesses(B, np.random.default_rng(seed))
     params = prob.model.params
     rows = {}
+    timed = {}  # peer -> a call of the whole batch returning (q, ok), timed below
+    first = {}  # peer -> the time of its first call (JAX peers: compile and run)
     for peer in peers:
         if peer == "scipy":
             S = min(SCIPY_SAMPLE[key], B)
@@ -239,11 +242,9 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
             rate = S / wall
             rows[peer] = dict(solves_per_s=rate, wall_s=B / rate, compile_s=0.0,
                               converged=verified(prob, q, ok), note=f"{S} guesses, extrapolated")
-            continue
-        if peer == "jaxmb_all":
+        elif peer == "jaxmb_all":
             rows[peer] = jaxmb_all_cores(key, B, seed, repeats)
-            continue
-        if peer == "numba":
+        elif peer == "numba":
             import _numba_peer
 
             if not _numba_peer.available() or key not in _numba_peer.KEYS:
@@ -253,20 +254,32 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
                 continue
             run = _numba_peer.make(key, prob.model.params)
             run(q0s[:8], prob.t)  # compile outside the timing
-            q, ok, wall, comp = time_host(lambda fn, x, t, run=run: run(x, t), None, q0s,
-                                          prob.t, repeats)
-            rows[peer] = dict(solves_per_s=B / wall, wall_s=wall, compile_s=comp,
-                              converged=verified(prob, q, ok), note="")
-            continue
-        if peer == "numpy":
-            q, ok, wall, comp = time_host(numpy_newton, prob.residual_jacobian, q0s, prob.t,
-                                          repeats)
+            timed[peer] = lambda run=run: run(q0s, prob.t)
+        elif peer == "numpy":
+            timed[peer] = lambda: numpy_newton(prob.residual_jacobian, q0s, prob.t)
         else:
             run = {"optx": make_optimistix, "naive": make_naive, "jaxmb": make_jaxmb,
                    "jaxmb_1": lambda m, t: make_jaxmb(m, t, threads=1)}[peer](prob.model, prob.t)
-            q, ok, wall, comp = time_jax(run, jnp.asarray(q0s), params, repeats)
-        rows[peer] = dict(solves_per_s=B / wall, wall_s=wall, compile_s=comp,
+            x = jnp.asarray(q0s)
+            timed[peer] = lambda run=run, x=x: _block(run(x, params))
+            t0 = time.perf_counter()
+            timed[peer]()
+            first[peer] = time.perf_counter() - t0
+    # the repeats of the timed peers alternate, best of each, so that a change of machine load
+    # during the measurement hits every peer alike
+    best = dict.fromkeys(timed, np.inf)
+    outs = {}
+    for _ in range(repeats):
+        for peer, call in timed.items():
+            t0 = time.perf_counter()
+            outs[peer] = call()
+            best[peer] = min(best[peer], time.perf_counter() - t0)
+    for peer in timed:
+        q, ok = (np.asarray(x) for x in outs[peer])
+        rows[peer] = dict(solves_per_s=B / best[peer], wall_s=best[peer],
+                          compile_s=max(first.get(peer, best[peer]) - best[peer], 0.0),
                           converged=verified(prob, q, ok), note="")
+    rows = {p: rows[p] for p in peers if p in rows}  # in the order asked for
     result = dict(problem=prob.name, n=prob.n, batch=B, peers=rows)
     if straggler:
         bad = q0s.copy()
