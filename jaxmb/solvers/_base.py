@@ -29,8 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["Linearization", "StepSolver", "eliminate", "gauss", "pivot_is_small", "reciprocal",
-           "take",
-           "row_norms"]
+           "row_norms", "take"]
 
 
 class Linearization(NamedTuple):
@@ -111,8 +110,9 @@ def pivot_is_small(pivot, n):
     return ~(jnp.abs(pivot) > n * jnp.finfo(pivot.dtype).eps)
 
 
-# above this many runs of consecutive indices, take() leaves the gather: the 10- and 30-link
-# loops' entries (33 and 103 runs) ran 5-10 % slower and compiled 4-10 times longer as slices
+# above this many runs of consecutive indices, take() leaves the gather: the 10-link loop's
+# entries (33 runs) ran about 10 % slower as slices, and with the band solver's other gathers
+# as slices too the loops compiled 4-10 times longer
 TAKE_MAX_RUNS = 16
 
 
@@ -123,7 +123,8 @@ def take(x, index):
     built from one slice of ``x`` per run, concatenated, instead of the gather that fancy
     indexing lowers to. XLA:CPU fuses slices into what produces and what reads them, and it
     does not fuse a gather: taking the slider-crank's 23 Jacobian entries from its jvps by a
-    gather made a Newton kernel run about a quarter slower. The values are the same bits.
+    gather made its Newton kernel 1.4x slower where C's transcendental functions are not
+    buffered (see ``newton/_program.py``). The values are the same bits.
     Raises IndexError for an index outside ``[0, len(x))`` (a gather would clamp it).
     """
     index = np.asarray(index, np.int64)
