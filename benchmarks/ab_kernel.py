@@ -1,0 +1,143 @@
+"""The Newton kernel of the working tree against that of another revision, in one process.
+
+On a shared machine the speed drifts by tens of per cent between minutes, so two processes
+run one after the other (or alternating) cannot tell a 10 % change from the drift. This script
+imports a second copy of the package, as it was at ``--against`` (``git archive`` into a
+temporary directory, imported as ``jaxmb_ab``), jit-compiles both kernels on the same chunk of
+each problem's guesses, runs each chunk to the end, and alternates the two (taking turns at
+going first) for ``--rounds`` rounds. It prints the medians, their ratio (working tree /
+other), and whether the two kernels' results are the same bits.
+
+Usage:
+  python benchmarks/ab_kernel.py --against HEAD~1
+  python benchmarks/ab_kernel.py --against main --problems slider_crank --rounds 30
+  python benchmarks/ab_kernel.py --against HEAD --constant-t   # t as a literal under the jit
+
+On Linux the script runs itself again with glibc's malloc told to keep freed memory
+(GLIBC_TUNABLES mmap_threshold and trim_threshold at 1 and 4 GiB): two executables taking
+turns otherwise move glibc's dynamic mmap threshold back and forth, and one of them can land
+in a mode where its temporary buffers are mapped afresh at every call. Without it two copies
+of the same code differed by up to 1.6x on the slider-crank; with it by 0-4 % (13 % once on
+the 10-link loop).
+
+``--constant-t`` closes over t instead of passing it as an argument, as a user's jit around
+solve_batch with a literal time does; C's transcendental functions are then not buffered
+(see jaxmb/newton/_program.py). Needs git and a checkout of the repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _problems import problems  # noqa: E402
+
+LANES = {"seed_task4": 4096, "slider_crank": 4096, "chain10": 512, "chain30": 512}
+MODELS = {"seed_task4": lambda m: m.models.seed_task4(),
+          "slider_crank": lambda m: m.models.slider_crank(),
+          "chain10": lambda m: m.models.closed_chain(10),
+          "chain30": lambda m: m.models.closed_chain(30)}
+COPY = "jaxmb_ab"
+WORKING = "jaxmb_wt"
+
+
+def import_revision(rev: str, where: str):
+    """The package as it was at ``rev``, imported under the name jaxmb_ab."""
+    root = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=HERE, check=True,
+                          capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run(["git", "archive", rev, "jaxmb"], cwd=root, check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", where], input=archive, check=True)
+    os.rename(os.path.join(where, "jaxmb"), os.path.join(where, COPY))
+    sys.path.insert(0, where)
+    return importlib.import_module(COPY)
+
+
+def import_working_tree(where: str):
+    """The working tree's package, copied and imported under the name jaxmb_wt: both kernels
+    then come from copies imported the same way (the package imported as ``jaxmb`` ran
+    slower than a copy of the very same code, by 0-38 %)."""
+    import shutil
+
+    shutil.copytree(os.path.join(os.path.dirname(HERE), "jaxmb"), os.path.join(where, WORKING),
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    return importlib.import_module(WORKING)
+
+
+def kernel(pkg, key, q0s, t, method, constant_t):
+    """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end."""
+    K = importlib.import_module(pkg.__name__ + ".newton._kernel")
+    model = MODELS[key](pkg)
+    cons, params = model.constraints, model.params
+    solver = pkg.solvers.select(cons, q0s[0], t, params)
+    opts = K.Options(max_iter=50, method=method)
+    atol, rtol = K.resolve_tolerances(q0s.dtype, 1e-10, 0.0)
+    state = K.init_state(q0s, opts)
+    if constant_t:
+        fn = jax.jit(lambda st: K.run_lanes(cons, solver, opts, st, t, params, atol, rtol, 0))
+        return lambda: fn(state)
+    fn = jax.jit(lambda st, t_: K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol, 0))
+    t_arg = jnp.asarray(t, q0s.dtype)
+    return lambda: fn(state, t_arg)
+
+
+TUNABLES = "glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296"
+
+
+def main(argv=None):
+    if sys.platform.startswith("linux") and "GLIBC_TUNABLES" not in os.environ:
+        os.execve(sys.executable, [sys.executable, *sys.argv],
+                  dict(os.environ, GLIBC_TUNABLES=TUNABLES))
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--against", required=True, help="the git revision to compare with")
+    ap.add_argument("--problems", nargs="+", default=list(LANES), choices=list(LANES))
+    ap.add_argument("--rounds", type=int, default=20)
+    ap.add_argument("--method", default="newton", choices=("newton", "handoff", "lm"))
+    ap.add_argument("--constant-t", action="store_true")
+    args = ap.parse_args(argv)
+
+    with tempfile.TemporaryDirectory() as where:
+        other = import_revision(args.against, where)
+        jaxmb = import_working_tree(where)
+        print(f"working tree against {args.against}; "
+              f"{args.rounds} rounds, the chunk run to the end")
+        for key in args.problems:
+            prob = problems()[key]
+            q0s = jnp.asarray(prob.guesses(LANES[key], np.random.default_rng(0)))
+            calls = {name: kernel(pkg, key, q0s, prob.t, args.method, args.constant_t)
+                     for name, pkg in (("new", jaxmb), ("old", other))}
+            outs = {name: jax.block_until_ready(call()) for name, call in calls.items()}
+            same = all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                       for a, b in zip(jax.tree_util.tree_leaves(outs["new"][:-1]),
+                                       jax.tree_util.tree_leaves(outs["old"][:-1]),
+                                       strict=True))
+            times = {name: [] for name in calls}
+            for i in range(args.rounds):
+                for name in (("new", "old") if i % 2 == 0 else ("old", "new")):
+                    call = calls[name]
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(call())
+                    times[name].append(time.perf_counter() - t0)
+            new, old = (float(np.median(times[n])) for n in ("new", "old"))
+            print(f"  {prob.name:>24} ({LANES[key]} lanes): new {new * 1e3:7.2f} ms, "
+                  f"old {old * 1e3:7.2f} ms, new / old {new / old:.2f}; "
+                  f"results {'bitwise the same' if same else 'DIFFER'}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
