@@ -142,12 +142,14 @@ def _noisy(model, sigma):
     return guesses
 
 
-def problems():
-    sc = jaxmb.models.slider_crank()
-    ch10 = jaxmb.models.closed_chain(10)
-    ch30 = jaxmb.models.closed_chain(30)
+def problems(pkg=jaxmb):
+    """The problems by key, their models built by ``pkg`` (jaxmb, or a copy of another revision
+    of it: benchmarks/ab_kernel.py)."""
+    sc = pkg.models.slider_crank()
+    ch10 = pkg.models.closed_chain(10)
+    ch30 = pkg.models.closed_chain(30)
     return {
-        "seed_task4": Problem("seed task 4", jaxmb.models.seed_task4(), 0.0, _task4_guesses,
+        "seed_task4": Problem("seed task 4", pkg.models.seed_task4(), 0.0, _task4_guesses,
                               _task4_np, (1,)),
         "slider_crank": Problem("slider-crank", sc, 0.0, _noisy(sc, 0.05), _slider_crank_np,
                                 (2, 5, 8)),

@@ -4,9 +4,10 @@ On a shared machine the speed drifts by tens of per cent between minutes, so two
 run one after the other (or alternating) cannot tell a 10 % change from the drift. This script
 imports a second copy of the package, as it was at ``--against`` (``git archive`` into a
 temporary directory, imported as ``jaxmb_ab``), jit-compiles both kernels on the same chunk of
-each problem's guesses, runs each chunk to the end, and alternates the two (taking turns at
-going first) for ``--rounds`` rounds. It prints the medians, their ratio (working tree /
-other), and whether the two kernels' results are the same bits.
+each problem's guesses (as many as solve_batch puts in a chunk), runs each chunk to the end,
+and alternates the two (taking turns at going first) for ``--rounds`` rounds. It prints the
+medians, their ratio (working tree / other), and whether the two kernels' results are the
+same bits.
 
 Usage:
   python benchmarks/ab_kernel.py --against HEAD~1
@@ -46,11 +47,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _problems import problems  # noqa: E402
 
-LANES = {"seed_task4": 4096, "slider_crank": 4096, "chain10": 512, "chain30": 512}
-MODELS = {"seed_task4": lambda m: m.models.seed_task4(),
-          "slider_crank": lambda m: m.models.slider_crank(),
-          "chain10": lambda m: m.models.closed_chain(10),
-          "chain30": lambda m: m.models.closed_chain(30)}
+PROBLEMS = ("seed_task4", "slider_crank", "chain10", "chain30")
 COPY = "jaxmb_ab"
 WORKING = "jaxmb_wt"
 
@@ -63,14 +60,12 @@ def import_revision(rev: str, where: str):
                              capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", where], input=archive, check=True)
     os.rename(os.path.join(where, "jaxmb"), os.path.join(where, COPY))
-    sys.path.insert(0, where)
     return importlib.import_module(COPY)
 
 
 def import_working_tree(where: str):
-    """The working tree's package, copied and imported under the name jaxmb_wt: both kernels
-    then come from copies imported the same way (the package imported as ``jaxmb`` ran
-    slower than a copy of the very same code, by 0-38 %)."""
+    """The working tree's package, copied and imported under the name jaxmb_wt, so that both
+    kernels come from copies imported the same way."""
     import shutil
 
     shutil.copytree(os.path.join(os.path.dirname(HERE), "jaxmb"), os.path.join(where, WORKING),
@@ -78,10 +73,9 @@ def import_working_tree(where: str):
     return importlib.import_module(WORKING)
 
 
-def kernel(pkg, key, q0s, t, method, constant_t):
+def kernel(pkg, model, q0s, t, method, constant_t):
     """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end."""
     K = importlib.import_module(pkg.__name__ + ".newton._kernel")
-    model = MODELS[key](pkg)
     cons, params = model.constraints, model.params
     solver = pkg.solvers.select(cons, q0s[0], t, params)
     opts = K.Options(max_iter=50, method=method)
@@ -105,21 +99,28 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--against", required=True, help="the git revision to compare with")
-    ap.add_argument("--problems", nargs="+", default=list(LANES), choices=list(LANES))
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
     ap.add_argument("--rounds", type=int, default=20)
     ap.add_argument("--method", default="newton", choices=("newton", "handoff", "lm"))
     ap.add_argument("--constant-t", action="store_true")
     args = ap.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as where:
+        sys.path.insert(0, where)
         other = import_revision(args.against, where)
         jaxmb = import_working_tree(where)
-        print(f"working tree against {args.against}; "
-              f"{args.rounds} rounds, the chunk run to the end")
+        from jaxmb_wt.newton._scheduler import DEFAULT_MEMORY, lanes_per_chunk
+
+        print(f"working tree against {args.against}; {args.rounds} rounds, the chunk run to "
+              "the end")
         for key in args.problems:
-            prob = problems()[key]
-            q0s = jnp.asarray(prob.guesses(LANES[key], np.random.default_rng(0)))
-            calls = {name: kernel(pkg, key, q0s, prob.t, args.method, args.constant_t)
+            prob = problems(jaxmb)[key]
+            solver = jaxmb.solvers.select(prob.model.constraints, jnp.asarray(prob.model.q0),
+                                          prob.t, prob.model.params)
+            lanes = lanes_per_chunk(solver, 8, DEFAULT_MEMORY)  # solve_batch's chunk size
+            q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
+            calls = {name: kernel(pkg, problems(pkg)[key].model, q0s, prob.t, args.method,
+                                  args.constant_t)
                      for name, pkg in (("new", jaxmb), ("old", other))}
             outs = {name: jax.block_until_ready(call()) for name, call in calls.items()}
             same = all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
@@ -134,7 +135,7 @@ def main(argv=None):
                     jax.block_until_ready(call())
                     times[name].append(time.perf_counter() - t0)
             new, old = (float(np.median(times[n])) for n in ("new", "old"))
-            print(f"  {prob.name:>24} ({LANES[key]} lanes): new {new * 1e3:7.2f} ms, "
+            print(f"  {prob.name:>24} ({lanes} lanes): new {new * 1e3:7.2f} ms, "
                   f"old {old * 1e3:7.2f} ms, new / old {new / old:.2f}; "
                   f"results {'bitwise the same' if same else 'DIFFER'}", flush=True)
 

@@ -214,6 +214,20 @@ def time_jax(run, q0s, params, repeats):
     return np.asarray(q), np.asarray(ok), best, max(first - best, 0.0)
 
 
+def in_turns(calls, repeats):
+    """Each of ``calls`` (name -> a call returning its result, computed when it returns) once per
+    round for ``repeats`` rounds, taking turns, so that a change of the machine's load during
+    the measurement hits them alike: the best time of each, and the last result of each."""
+    best = dict.fromkeys(calls, np.inf)
+    outs = {}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            outs[name] = call()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best, outs
+
+
 def time_host(run, fn, q0s, t, repeats):
     best, out = np.inf, None
     for _ in range(repeats):
@@ -265,15 +279,7 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
             t0 = time.perf_counter()
             timed[peer]()
             first[peer] = time.perf_counter() - t0
-    # the repeats of the timed peers alternate, best of each, so that a change of machine load
-    # during the measurement hits every peer alike
-    best = dict.fromkeys(timed, np.inf)
-    outs = {}
-    for _ in range(repeats):
-        for peer, call in timed.items():
-            t0 = time.perf_counter()
-            outs[peer] = call()
-            best[peer] = min(best[peer], time.perf_counter() - t0)
+    best, outs = in_turns(timed, repeats)
     for peer in timed:
         q, ok = (np.asarray(x) for x in outs[peer])
         rows[peer] = dict(solves_per_s=B / best[peer], wall_s=best[peer],
@@ -286,20 +292,18 @@ def bench_problem(key, prob, B, repeats, peers, seed, straggler):
         bad[B // 2] = _pathological(key, prob)
         strag = {}
         for peer in [p for p in peers if p in ("jaxmb", "naive", "numpy")]:
-            # clean and straggler runs alternate, best of each, so that a change of machine
-            # load during the measurement hits both alike
-            clean = slow = np.inf
-            if peer != "numpy":
+            if peer == "numpy":
+                calls = {name: (lambda x=x: numpy_newton(prob.residual_jacobian, x, prob.t))
+                         for name, x in (("clean", q0s), ("slow", bad))}
+            else:
                 run = {"naive": make_naive, "jaxmb": make_jaxmb}[peer](prob.model, prob.t)
-            for _ in range(max(repeats, 3)):
-                if peer == "numpy":
-                    c = time_host(numpy_newton, prob.residual_jacobian, q0s, prob.t, 1)[2]
-                    s = time_host(numpy_newton, prob.residual_jacobian, bad, prob.t, 1)[2]
-                else:
-                    c = time_jax(run, jnp.asarray(q0s), params, 1)[2]
-                    s = time_jax(run, jnp.asarray(bad), params, 1)[2]
-                clean, slow = min(clean, c), min(slow, s)
-            strag[peer] = dict(clean_s=clean, straggler_s=slow, ratio=slow / clean)
+                calls = {name: (lambda x=x, run=run: _block(run(x, params)))
+                         for name, x in (("clean", jnp.asarray(q0s)), ("slow", jnp.asarray(bad)))}
+                for call in calls.values():  # compile outside the timing
+                    call()
+            best, _ = in_turns(calls, max(repeats, 3))
+            strag[peer] = dict(clean_s=best["clean"], straggler_s=best["slow"],
+                               ratio=best["slow"] / best["clean"])
         result["straggler"] = strag
     return result
 

@@ -48,8 +48,7 @@ class PatternSolver(StepSolver):
                                 out_axes=1)(seeds)
 
             T = jax.vmap(lane, out_axes=-1)(q)  # (m, colours, B)
-            E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), lay.rows * lay.count
-                     + lay.colour[lay.cols])
+            at = lay.rows * lay.count + lay.colour[lay.cols]  # entry e at T[row, its colour]
         else:
             seeds = np.zeros((self.m, lay.count))
             seeds[np.arange(self.m), lay.colour] = 1.0
@@ -60,8 +59,8 @@ class PatternSolver(StepSolver):
                 return jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
 
             T = jax.vmap(lane, out_axes=-1)(q)  # (n, colours, B)
-            E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), lay.cols * lay.count
-                     + lay.colour[lay.rows])
+            at = lay.cols * lay.count + lay.colour[lay.rows]  # entry e at T[col, its colour]
+        E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), at)
         absE = jnp.concatenate([jnp.abs(E), jnp.zeros((1,) + E.shape[1:], dtype)])
         row_sum, row_max = row_norms(absE[lay.by_row], axis=1)  # (m, B) each
         finite = jnp.all(jnp.isfinite(row_sum), axis=0)
