@@ -9,7 +9,7 @@ import pytest
 
 import jaxmb
 from jaxmb import Status
-from jaxmb.newton._program import _stages, flatten, replay
+from jaxmb.newton._program import _PARTNERS, _TANGENTS, TRANSCENDENTAL, _stages, flatten, replay
 
 
 @jax.jit
@@ -35,7 +35,15 @@ T = jnp.asarray(0.5)
 
 
 def _conds(jaxpr):
-    return [e for e in jaxpr.eqns if e.primitive.name == "cond"]
+    """The conditionals of ``jaxpr``, those inside its custom_jvp calls included."""
+    found = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "cond":
+            found.append(e)
+        else:
+            if "call_jaxpr" in e.params:
+                found += _conds(e.params["call_jaxpr"].jaxpr)
+    return found
 
 
 def test_nested_jits_are_inlined():
@@ -114,3 +122,75 @@ def test_solves_with_kept_functions_match_the_closed_form(rng, dtype):
     one = jax.jit(lambda q: jaxmb.solve(model.constraints, q, 0.0, model.params).q)(
         jnp.asarray(q0s[0], dtype))
     np.testing.assert_allclose(one, [5.0, np.arctan(4 / 3)], rtol=tol)
+
+
+def _inside(jaxpr):
+    """The primitives evaluated in the conditionals of ``jaxpr``, with repeats."""
+    return sorted(e.primitive.name for c in _conds(jaxpr)
+                  for e in c.params["branches"][0].jaxpr.eqns
+                  if e.primitive.name in TRANSCENDENTAL)
+
+
+def test_one_value_written_twice_is_evaluated_once():
+    """cos(q0) traced in two places (two slices of q) is one evaluation, and sin's tangent
+    reads that cos: the jvp's conditional holds one sin and one cos, its tangents none."""
+    def fn(q, t):
+        return jnp.stack([jnp.cos(q[0]) * q[1], jnp.sin(q[0]) + jnp.cos(q[0]) * t])
+
+    g = _replayed(fn, Q, T)
+    assert _inside(jax.make_jaxpr(g)(Q, T).jaxpr) == ["cos", "sin"]
+    jvp = jax.make_jaxpr(lambda q, t: jax.jvp(lambda x: g(x, t), (q,), (q,)))(Q, T).jaxpr
+    assert _inside(jvp) == ["cos", "sin"]
+    assert not {e.primitive.name for e in jvp.eqns} & TRANSCENDENTAL
+    np.testing.assert_array_equal(jax.jit(g)(Q, T), jax.jit(fn)(Q, T))
+    for jac in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_array_equal(jax.jit(jac(g))(Q, T), jax.jit(jac(fn))(Q, T))
+
+
+_UNARY = {"sin": jnp.sin, "cos": jnp.cos, "sinh": jnp.sinh, "cosh": jnp.cosh, "tan": jnp.tan,
+          "tanh": jnp.tanh, "logistic": jax.nn.sigmoid, "exp": jnp.exp, "expm1": jnp.expm1,
+          "log": jnp.log, "log1p": jnp.log1p, "sqrt": jnp.sqrt, "rsqrt": jax.lax.rsqrt,
+          "atan": jnp.arctan}
+
+
+@pytest.mark.parametrize("name", sorted(_TANGENTS))
+def test_tangents_from_buffers(name):
+    """Every rule of _TANGENTS: the jvp's conditional evaluates the function once (and its
+    partner) and no transcendental function is left in the tangents; the derivatives (forward
+    and reverse mode, second ones too, float64 and float32) are those of the function to a
+    few units of rounding (JAX's rule, evaluated where XLA fuses the function into the tangent,
+    can read a value of it one unit away from the value it returns)."""
+    def fn(q, t):
+        if name == "atan2":
+            v = jnp.arctan2(q[0], q[1])
+        else:
+            v = _UNARY[name](q[0])
+        return jnp.stack([v * t + q[1], v * v - q[0]])
+
+    for dtype in (np.float64, np.float32):
+        q, t = jnp.asarray([0.7, 1.3], dtype), jnp.asarray(0.5, dtype)
+        g = _replayed(fn, q, t)
+        jvp = jax.make_jaxpr(lambda q_, t_, g=g: jax.jvp(lambda x: g(x, t_), (q_,), (q_,)))
+        assert _inside(jvp(q, t).jaxpr) == sorted({name, _PARTNERS.get(name, name)})
+        assert not {e.primitive.name for e in jvp(q, t).jaxpr.eqns} & TRANSCENDENTAL
+        eps = float(jnp.finfo(dtype).eps)
+        np.testing.assert_allclose(jax.jit(g)(q, t), fn(q, t), rtol=4 * eps, atol=4 * eps)
+        for jac in (jax.jacfwd, jax.jacrev):
+            np.testing.assert_allclose(jax.jit(jac(g))(q, t), jac(fn)(q, t), rtol=8 * eps,
+                                       atol=8 * eps)
+        h = jax.jit(jax.hessian(lambda x, g=g, t=t: g(x, t)[1]))(q)
+        np.testing.assert_allclose(h, jax.hessian(lambda x, t=t: fn(x, t)[1])(q),
+                                   rtol=100 * eps, atol=100 * eps)
+
+
+def test_functions_without_a_rule_keep_jaxs_derivatives():
+    """A kept function with no rule (cbrt here) is evaluated in a conditional of its own, with
+    JAX's rule; one with a rule beside it is not affected."""
+    def fn(q, t):
+        return jnp.stack([jnp.cbrt(q[0]) * t, jnp.tan(q[1])])
+
+    g = _replayed(fn, Q, T)
+    assert _inside(jax.make_jaxpr(g)(Q, T).jaxpr) == ["cbrt", "tan"]
+    assert len(_conds(jax.make_jaxpr(g)(Q, T).jaxpr)) == 2
+    for jac in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(jax.jit(jac(g))(Q, T), jax.jit(jac(fn))(Q, T), rtol=1e-15)
