@@ -63,22 +63,23 @@ def _arity(fn):
     return lo, hi, tuple(kwonly), str(sig)
 
 
-def jacobian_of(f, q, mode: str = "fwd"):
+def jacobian_of(f, q, mode: str = "fwd", has_aux: bool = False):
     """The Jacobian of ``f`` (q (n,) -> (m,)) at q.
 
     ``mode``: "fwd" (``jax.jacfwd``, n forward passes), "rev" (``jax.jacrev``, m reverse passes)
     or "auto" (reverse mode, and forward mode when reverse mode cannot differentiate f: a
     ``lax.while_loop`` inside, or a ``custom_jvp`` that cannot be transposed; a genuine error
-    in f raises again from forward mode).
+    in f raises again from forward mode). ``has_aux``: f returns (value, aux), and the result
+    is (Jacobian, aux), as for ``jax.jacfwd``.
     """
     if mode == "fwd":
-        return jax.jacfwd(f)(q)
+        return jax.jacfwd(f, has_aux=has_aux)(q)
     if mode == "rev":
-        return jax.jacrev(f)(q)
+        return jax.jacrev(f, has_aux=has_aux)(q)
     try:
-        return jax.jacrev(f)(q)
+        return jax.jacrev(f, has_aux=has_aux)(q)
     except (ValueError, TypeError, NotImplementedError):
-        return jax.jacfwd(f)(q)
+        return jax.jacfwd(f, has_aux=has_aux)(q)
 
 
 def _needs_forward_mode(method):

@@ -589,3 +589,73 @@ def test_a_custom_vjp_constraint_solves_with_reverse_mode():
         cons.C_dot(sol.q, jnp.ones(2), 0.0, params)
     with pytest.raises(TypeError, match="acceleration_rhs .* needs forward-mode"):
         cons.acceleration_rhs(sol.q, jnp.ones(2), 0.0, params)
+
+
+def test_c_and_c_q_from_one_evaluation_take_the_same_steps(monkeypatch):
+    """Where C's transcendental functions are buffered (t traced), a Newton pass takes C and
+    C_q at its trial point from one evaluation; the same guesses with C_q formed at the start
+    of each pass instead take the same steps (tan in seed task 4, sin and cos in the
+    slider-crank), through both phases of "auto" and with damping."""
+    from jaxmb.newton import _kernel
+
+    rng = np.random.default_rng(8)
+    m = jaxmb.models.seed_task4()
+    s = jaxmb.models.slider_crank()
+    cases = [(m.constraints, np.column_stack([rng.uniform(-10, 10, 1500),
+                                              rng.uniform(-np.pi, np.pi, 1500)]), m.params),
+             (s.constraints, s.q0 + 0.3 * rng.normal(size=(600, s.q0.size)), s.params)]
+    seen = []
+    real = _kernel._lane_functions
+
+    def spy(*args):
+        out = real(*args)
+        seen.append(out[2])
+        return out
+
+    monkeypatch.setattr(_kernel, "_lane_functions", spy)
+    jax.clear_caches()  # the kernels are traced here, not taken from earlier tests
+    results = []
+    for method, damped in (("auto", False), ("newton", True)):
+        for cons, q0s, params in cases:
+            results.append(jaxmb.solve_batch(cons, q0s, 0.0, params, method=method,
+                                             damped=damped, threads=1))
+    assert seen and all(seen)  # solve_batch's kernels take t traced: one evaluation
+    seen.clear()
+    monkeypatch.setattr(_kernel, "buffers", lambda closed: False)
+    jax.clear_caches()
+    i = 0
+    for method, damped in (("auto", False), ("newton", True)):
+        for cons, q0s, params in cases:
+            other = jaxmb.solve_batch(cons, q0s, 0.0, params, method=method, damped=damped,
+                                      threads=1)
+            ref = results[i]
+            i += 1
+            np.testing.assert_array_equal(np.asarray(other.status), np.asarray(ref.status))
+            np.testing.assert_array_equal(np.asarray(other.iterations),
+                                          np.asarray(ref.iterations))
+            np.testing.assert_allclose(np.asarray(other.q), np.asarray(ref.q), rtol=1e-13,
+                                       atol=1e-14)
+            assert np.mean(np.asarray(ref.status) == Status.CONVERGED) > 0.5
+    assert seen and not any(seen)
+
+
+def test_one_evaluation_only_where_c_is_buffered():
+    """C and C_q come from one evaluation only where t is traced and C has transcendental
+    functions of scalars: not for a literal t, nor for a polynomial C."""
+    from jaxmb.newton._kernel import _lane_functions
+
+    m = jaxmb.models.seed_task4()
+    q = jnp.ones((4, 2))
+    flags = {}
+
+    def probe(t):
+        flags[isinstance(t, jax.core.Tracer)] = _lane_functions(
+            m.constraints, t, m.params, 1e-10, 0.0, q)[2]
+        return t
+
+    jax.jit(probe)(0.0)
+    probe(0.0)
+    assert flags == {True: True, False: False}
+    poly = jaxmb.Constraints(lambda q, t: jnp.stack([q[0] ** 2 - t, q[1] - q[0]]))
+    assert not jax.jit(lambda t: _lane_functions(poly, t, None, 1e-10, 0.0, q)[2] or t)(0.0)
+

@@ -334,6 +334,55 @@ def test_rev_mode_entries_equal_fwd_mode(rng):
         np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-15)
 
 
+class _OwnSolver(solvers.DenseLU):
+    """A solver that brings only linearize and solve: the interface's default
+    value_and_linearize evaluates C on its own."""
+
+    def value_and_linearize(self, f, q):
+        return solvers.StepSolver.value_and_linearize(self, f, q)
+
+
+@pytest.mark.parametrize("mode", ["fwd", "rev"])
+@pytest.mark.parametrize("kind", ["lu", "gauss", "band", "btf", "lstsq", "default"])
+def test_value_and_linearize_is_c_and_linearize(rng, kind, mode):
+    """C from the linearization's own jvps (vjps) is C, and the linearization is the same
+    bits as linearize's, in both modes, under jit and vmap over an extra axis."""
+    if kind == "lstsq":
+        M, n = rng.normal(size=(5, 8)), 8
+        solver = solvers.LeastSquares(5, 8, mode=mode)
+    elif kind == "default":
+        M, n = rng.normal(size=(4, 4)) + 4 * np.eye(4), 4
+        solver = _OwnSolver(4, 4, mode=mode)
+    else:
+        solver, M, P = _square_case(rng, kind)
+        n = M.shape[0]
+        if kind in ("band", "btf"):
+            solver = type(solver)(**{**{f: getattr(solver, f) for f in
+                                        solver.__dataclass_fields__}, "mode": mode})
+        else:
+            solver = type(solver)(n, n, mode=mode)
+    f = _system(M, np.float64)
+    Q = 1.0 + rng.random((6, n))
+    Q[2, 0] = np.nan  # a non-finite lane stays in its lane
+
+    @jax.jit
+    def both(q):
+        return solver.value_and_linearize(f, q), (jax.vmap(f)(q), solver.linearize(f, q))
+
+    (C, lin), (C_ref, lin_ref) = both(jnp.asarray(Q))
+    np.testing.assert_array_equal(np.asarray(C), np.asarray(C_ref))
+    for a, b in zip(jax.tree_util.tree_leaves(lin), jax.tree_util.tree_leaves(lin_ref),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(C)[[0, 1, 3]], (Q[[0, 1, 3]] ** 2 / 2) @ M.T,
+                               rtol=1e-12, atol=1e-12)
+    assert np.isnan(np.asarray(C)[2]).any() and np.isfinite(np.asarray(C)[[0, 1, 3, 4, 5]]).all()
+    # vmap over an extra axis of lanes: the same as one call on the flattened chunk
+    C2 = jax.jit(jax.vmap(lambda q: solver.value_and_linearize(f, q)[0]))(
+        jnp.asarray(Q).reshape(2, 3, n))
+    np.testing.assert_array_equal(np.asarray(C2).reshape(C.shape), np.asarray(C))
+
+
 @pytest.mark.parametrize("index", [
     np.array([0, 1, 2]), np.array([[3, 4], [7, 8]]), np.array([9, 0, 1, 5]),
     np.array([1, 1, 2]), np.zeros((0,), int), np.zeros((2, 0), int),

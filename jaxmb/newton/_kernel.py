@@ -2,12 +2,13 @@
 
 A Newton pass linearizes C at every running lane's q_k (the step solver's form of C_q and its
 norm), solves C_q dq = -C for the step, takes it, and evaluates C at q_{k+1}, which decides at
-once whether q_{k+1} solves; finished lanes are carried unchanged. The globalised methods add
-Levenberg-Marquardt passes (``_lm``): ``method="lm"`` takes only those, ``method="auto"``
-Newton passes until a lane's Newton step is singular or leaves the domain of C, or max|C| has
-not improved for ``STALL`` passes, or ``NEWTON_PASSES`` have not converged, and then
-Levenberg-Marquardt passes from the lane's own guess: a guess converges when either method
-takes it to a root.
+once whether q_{k+1} solves; finished lanes are carried unchanged. Where C's transcendental
+functions are buffered, C_q at q_{k+1} comes from the same evaluation and is the next pass's
+(see :func:`_lane_functions`). The globalised methods add Levenberg-Marquardt passes
+(``_lm``): ``method="lm"`` takes only those, ``method="auto"`` Newton passes until a lane's
+Newton step is singular or leaves the domain of C, or max|C| has not improved for ``STALL``
+passes, or ``NEWTON_PASSES`` have not converged, and then Levenberg-Marquardt passes from the
+lane's own guess: a guess converges when either method takes it to a root.
 Every lane ends with an honest :class:`Status`: a NaN never counts as converged, and a lane
 that fails keeps its last finite iterate without touching any other lane.
 """
@@ -25,7 +26,7 @@ from .. import solvers
 from .._compile import abstract_key, jaxpr_key
 from ..solvers import StepSolver
 from ._lm import init_lm, lm_pass
-from ._program import buffered, flatten, replay
+from ._program import buffered, buffers, flatten, replay
 from ._types import HANDOFF, RUNNING, Status, default_tolerances, first_true
 
 __all__ = ["DEFAULT_MAX_ITER", "METHODS", "NEWTON_PASSES", "STALL", "Options", "State",
@@ -146,10 +147,20 @@ def _backtrack(f, q, r, dq):
 
 
 def _lane_step(f, opts: Options, q, r, dq):
-    """One lane's trial point q_{k+1} (the Newton step, or its damped fraction) and C there,
-    its max-norm and finiteness."""
-    q_new = _backtrack(f, q, r, dq) if opts.damped else q + dq
-    return (q_new, *_residual(f, q_new))
+    """One lane's trial point q_{k+1}: the Newton step, or its damped fraction."""
+    return _backtrack(f, q, r, dq) if opts.damped else q + dq
+
+
+def _evaluated(f, solver: StepSolver, opts: Options, joint, q):
+    """(C at every lane of ``q``, its max-norms, whether finite, and C_q there): the carry a
+    pass reads. With ``joint`` (see :func:`_lane_functions`) Newton passes take C_q from the
+    same evaluation as C; otherwise they form C_q at the start of the pass, and
+    Levenberg-Marquardt passes their own: the carry holds none (None)."""
+    if opts.method == "lm" or not joint:
+        return (*jax.vmap(lambda x: _residual(f, x))(q), None)
+    r, lin = solver.value_and_linearize(f, q)
+    r = r.astype(q.dtype)
+    return r, jax.vmap(_inf_norm)(r), jnp.all(jnp.isfinite(r), axis=1), lin
 
 
 class Watch(NamedTuple):
@@ -232,20 +243,24 @@ def _lane_apply(st: State, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, d: D
         d.stepped | r_finite
 
 
-def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
-    """A Newton pass of every lane of ``st``: the new state and C at the lanes' q, its
-    max-norms and finiteness."""
-    lin = solver.linearize(f, st.q)
+def _newton_pass(f, solver, opts, joint, st, r, rnorm, r_finite, lin, tolerance):
+    """A Newton pass of every lane of ``st`` from C and C_q (``lin``, None: formed here) at its
+    q: the new state, and C (its max-norms, finiteness) and C_q (with ``joint``) at the
+    lanes' new q.
+
+    C_q is that of the trial point for every lane: a lane still running after the pass has
+    taken its step, and a finished one never reads C_q again."""
+    lin = solver.linearize(f, st.q) if lin is None else lin
     tol = jax.vmap(tolerance)(lin.scale, st.q)
     dq, singular = solver.solve(lin, -r, tol)
-    q_new, r_new, rnorm_new, r_new_finite = jax.vmap(lambda *a: _lane_step(f, opts, *a))(
-        st.q, r, dq)
+    q_new = jax.vmap(lambda *a: _lane_step(f, opts, *a))(st.q, r, dq)
+    r_new, rnorm_new, r_new_finite, lin_new = _evaluated(f, solver, opts, joint, q_new)
     # the decision feeds every field's update: computed once, as buffers
     decision = buffered(lambda a: jax.vmap(lambda *x: _lane_decide(opts, *x))(*a),
                         (st, rnorm, r_finite, tol, singular, lin.finite, q_new, rnorm_new,
                          r_new_finite), rnorm)
-    return jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new,
-                                 decision)
+    return (*jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new,
+                                   decision), lin_new)
 
 
 def constraints_key(cons, q, t, params) -> str:
@@ -262,27 +277,39 @@ def _constraints_key(cons, tree, avals):
     return f"{cons.jacobian}\n{jaxpr_key(closed)}"
 
 
-def _lane_functions(cons, t, params, atol, rtol):
-    """C of one lane at its guesses' dtype, and the tolerance of a lane."""
+def _lane_functions(cons, t, params, atol, rtol, q):
+    """C of one lane at the guesses' dtype, the tolerance of a lane, and whether Newton passes
+    take C and C_q at each trial point from one evaluation (``q``: the lanes' guesses).
 
+    They do where C has transcendental functions of scalars and t is traced, so that those
+    are buffered (``_program``): C then costs about what its functions cost, and the
+    linearization evaluates them anyway. Elsewhere evaluating C_q at the trial point costs
+    more than the residual it saves: a call also forms C_q at its last iterate, which the
+    lanes finishing there never use (the closed loops' C_q takes about six jvps).
+    """
     cache = {}
+    witness = t if isinstance(t, jax.core.Tracer) else None
 
-    def f(q):
+    def program(shape, dtype):
         # C is traced from Python once per lane shape and dtype; every further use (the
         # residual, the linearization's jvps, the trial point) replays its jaxpr, which costs
         # far less to trace than the user's Python under vmap and jvp
-        key = (q.shape, q.dtype)
+        key = (shape, dtype)
         if key not in cache:
-            lane = jax.ShapeDtypeStruct(q.shape, q.dtype)
+            lane = jax.ShapeDtypeStruct(shape, dtype)
             cache[key] = flatten(solvers.program(cons, lane, t, params))
+        return cache[key]
+
+    def f(q):
         leaves = jax.tree_util.tree_leaves((t, params))
-        r = replay(cache[key], [q, *leaves], t if isinstance(t, jax.core.Tracer) else None)[0]
+        r = replay(program(q.shape, q.dtype), [q, *leaves], witness)[0]
         return r.astype(q.dtype)  # the guesses' dtype: float64 params must not promote C
 
     def tolerance(scale, q):
         return _tolerance(atol, rtol, scale, q)
 
-    return f, tolerance
+    joint = witness is not None and buffers(program(q.shape[1:], q.dtype))
+    return f, tolerance, joint
 
 
 def _where_lanes(mask, new, old):
@@ -295,34 +322,33 @@ def _running(status):
     return jnp.sum((status == RUNNING).astype(jnp.int32))
 
 
-def _pass(f, solver, opts, tolerance, carry):
-    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite); finished
-    lanes are carried unchanged."""
-    st, r, rnorm, r_finite = carry
+def _pass(f, solver, opts, tolerance, joint, carry):
+    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite, C_q) (see
+    :func:`_evaluated`); finished lanes are carried unchanged."""
+    st, r, rnorm, r_finite, lin = carry
     active = st.status == RUNNING
     carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
     if opts.method == "lm":
         new = lm_pass(f, solver.mode, opts, *carry, tolerance)
-        return _where_lanes(active, new, (st, r, rnorm, r_finite))
+        return (*_where_lanes(active, new, (st, r, rnorm, r_finite)), None)
     # a Newton pass leaves a finished lane as it is by itself (no second masking), except the
     # residual, zeroed above where not finite
-    new, r2, rn2, rf2 = _newton_pass(f, solver, opts, *carry, tolerance)
-    return new, jnp.where(active[:, None], r2, r), rn2, rf2
+    new, r2, rn2, rf2, lin2 = _newton_pass(f, solver, opts, joint, *carry, lin, tolerance)
+    return new, jnp.where(active[:, None], r2, r), rn2, rf2, lin2
 
 
 def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
               exit_active):
     """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
     are (then the caller repacks the running ones into fewer lanes)."""
-    f, tolerance = _lane_functions(cons, t, params, atol, rtol)
+    f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, state.q)
 
     def cond(carry):
         count = _running(carry[0].status)
         return (count > 0) & (count > exit_active)
 
-    r, rnorm, r_finite = jax.vmap(lambda q: _residual(f, q))(state.q)
-    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, c),
-                              (state, r, rnorm, r_finite))[0]
+    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, joint, c),
+                              (state, *_evaluated(f, solver, opts, joint, state.q)))[0]
 
 
 _RESULT_FIELDS = ("q", "k", "status", "residual_norm", "step_norm")
@@ -340,12 +366,9 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     One call serves many chunks' worth of guesses: no host round trip between them, and no
     lane waits for a chunk's slowest guess while the queue has work.
     """
-    f, tolerance = _lane_functions(cons, t, params, atol, rtol)
+    f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, queue.q)
     S = queue.q.shape[0]
     count = jnp.minimum(jnp.asarray(count, jnp.int32), S)
-
-    def residuals(q):
-        return jax.vmap(lambda x: _residual(f, x))(q)
 
     def write_back(queue, st, mask, slot, fields=State._fields):
         idx = jnp.where(mask, slot, S)  # S is out of bounds: dropped
@@ -355,7 +378,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
             for name in fields})
 
     def refill(c):
-        (st, r, rnorm, r_finite), slot, nxt, queue = c
+        (st, *_), slot, nxt, queue = c
         finished = (st.status != RUNNING) & (slot >= 0)
         # a finished lane's result; q_prev and the method's carry matter only while running
         queue = write_back(queue, st, finished, slot, _RESULT_FIELDS)
@@ -366,11 +389,12 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         fresh = init_state(queue.q[row], opts, k=queue.k[row])
         fresh = fresh._replace(status=queue.status[row])
         st = _where_lanes(load, fresh, st)
-        rr = residuals(st.q)
-        r, rnorm, r_finite = _where_lanes(load, rr, (r, rnorm, r_finite))
+        # C (and C_q) at every lane's q: the same values as carried where a lane was not
+        # loaded (the carry always holds them at the lane's q), and lanes have no common axis
+        # in the step solver's form of C_q
         slot = jnp.where(load, src, jnp.where(finished, -1, slot))
         nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), count)
-        return (st, r, rnorm, r_finite), slot, nxt, queue
+        return (st, *_evaluated(f, solver, opts, joint, st.q)), slot, nxt, queue
 
     def cond(c):
         (st, *_), _, nxt, _ = c
@@ -385,7 +409,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
                          lambda c: c, c)
         lanes_c, slot, nxt, queue = c
-        return _pass(f, solver, opts, tolerance, lanes_c), slot, nxt, queue
+        return _pass(f, solver, opts, tolerance, joint, lanes_c), slot, nxt, queue
 
     slot = jnp.arange(lanes, dtype=jnp.int32)
     first = jax.tree_util.tree_map(lambda a: a[:lanes], queue)
@@ -393,7 +417,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     first = first._replace(status=jnp.where(loaded, first.status, Status.CONVERGED))
     slot = jnp.where(loaded, slot, -1)
     nxt = jnp.minimum(jnp.asarray(lanes, jnp.int32), count)
-    c = ((first, *residuals(first.q)), slot, nxt, queue)
+    c = ((first, *_evaluated(f, solver, opts, joint, first.q)), slot, nxt, queue)
     (st, *_), slot, _, queue = jax.lax.while_loop(cond, body, c)
     return write_back(queue, st, slot >= 0, slot)
 

@@ -9,6 +9,10 @@ is hashable, so it is a static argument of the compiled kernels. It does two thi
     forms C_q at every lane of ``q`` (B, n) in the form this solver reads (a dense matrix per
     lane, or C_q's entries on its pattern from compressed jvps), with the two numbers the
     kernel needs of it: ``scale`` = ||C_q||_inf and whether C_q is ``finite``.
+``value_and_linearize(f, q)``
+    C at every lane with :meth:`linearize`'s result, from one evaluation where C_q comes from
+    jvps or vjps of f (their primal output is C): the Newton kernel takes C and C_q at each
+    new iterate together, so that C's functions are evaluated once per pass.
 ``solve(lin, rhs, tol)``
     returns x (B, n) with C_q x = rhs (B, m) and a ``singular`` flag per lane; x is zero where
     singular.
@@ -60,6 +64,12 @@ class StepSolver(abc.ABC):
     @abc.abstractmethod
     def linearize(self, f, q) -> Linearization:
         """C_q of ``f`` (one lane's q (n,) -> C (m,)) at every row of ``q`` (B, n)."""
+
+    def value_and_linearize(self, f, q):
+        """(C (B, m), :meth:`linearize`'s Linearization) at every row of ``q`` (B, n). The
+        default evaluates C on its own; the built-in solvers take it from their jvps or
+        vjps."""
+        return jax.vmap(f)(q), self.linearize(f, q)
 
     @abc.abstractmethod
     def solve(self, lin: Linearization, rhs, tol=None):
