@@ -659,3 +659,39 @@ def test_one_evaluation_only_where_c_is_buffered():
     poly = jaxmb.Constraints(lambda q, t: jnp.stack([q[0] ** 2 - t, q[1] - q[0]]))
     assert not jax.jit(lambda t: _lane_functions(poly, t, None, 1e-10, 0.0, q)[2] or t)(0.0)
 
+
+def test_host_gather_and_scatter_are_fancy_indexing(rng):
+    """The scheduler's host copies (np.take, and rows moved as opaque items) give what
+    fancy indexing gives: for rows of 1-D, 2-D and 3-D leaves, a non-contiguous leaf, a run of
+    lanes (a slice) and scattered ones, and the padding of a short chunk."""
+    from jaxmb.newton import _scheduler
+    from jaxmb.newton._kernel import State
+
+    B = 50
+    strided = np.asfortranarray(rng.normal(size=(B, 3)))  # not C-contiguous
+    state = State(rng.normal(size=(B, 3)), strided, rng.integers(0, 9, B).astype(np.int32),
+                  rng.integers(-1, 3, B).astype(np.int32), rng.normal(size=B),
+                  rng.normal(size=(B, 2, 2)), (rng.normal(size=(B, 2)).astype(np.float32),))
+    for idx in (np.array([3, 9, 10, 11, 40]), np.arange(7, 19)):
+        chunk = _scheduler._gather(state, idx, 16)
+        for a, c in zip(state, chunk, strict=True):
+            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(c),
+                            strict=True):
+                if x.dtype == np.int32 and x is state.status:
+                    continue
+                np.testing.assert_array_equal(y[:idx.size], x[idx])
+                np.testing.assert_array_equal(y[idx.size:], np.repeat(x[idx[:1]], 16 - idx.size,
+                                                                      axis=0))
+        assert (chunk.status[idx.size:] == Status.CONVERGED).all()
+        np.testing.assert_array_equal(chunk.status[:idx.size], state.status[idx])
+        out = jax.tree_util.tree_map(lambda x: jnp.asarray(x) * 2 if x.dtype.kind == "f"
+                                     else jnp.asarray(x) + 1, chunk)
+        want = jax.tree_util.tree_map(np.copy, state)
+        for x, y in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(out),
+                        strict=True):
+            x[idx] = np.asarray(y)[:idx.size]
+        _scheduler._scatter(state, idx, out)
+        for x, y in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(want),
+                        strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert not state.q_prev.flags.c_contiguous  # written in place, as it was

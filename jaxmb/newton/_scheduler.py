@@ -189,13 +189,24 @@ def _lanes(idx):
     return idx
 
 
+def _rows(a):
+    """``a`` (lanes first) as a 1-D array with one opaque item per lane, a view of the same
+    memory, where ``a`` is C-contiguous with more than one axis: NumPy's fancy indexing moves
+    such items about ten times faster than the rows of a 2-D array (4096 rows of two floats:
+    7 instead of 80 us), and the bytes are the same."""
+    if a.ndim < 2 or not a.flags.c_contiguous or not a.size:
+        return a
+    flat = a.reshape(a.shape[0], -1)
+    return flat.view(np.dtype((np.void, a.itemsize * flat.shape[1]))).reshape(a.shape[0])
+
+
 def _gather(state, idx, size):
     """The lanes idx of the host state as one chunk of ``size`` lanes (padding inactive)."""
     pad = size - idx.size
     sel = _lanes(idx)
 
     def take(a):
-        x = a[sel]
+        x = a[sel] if isinstance(sel, slice) else np.take(a, sel, axis=0)
         return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
 
     chunk = jax.tree_util.tree_map(take, state)
@@ -211,7 +222,12 @@ def _scatter(state, idx, out):
     sel = _lanes(idx)
     for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out),
                     strict=True):
-        a[sel] = np.asarray(b)[: idx.size]
+        b = np.asarray(b)[: idx.size]
+        rows = _rows(a)
+        if isinstance(sel, slice) or rows is a:
+            a[sel] = b
+        else:
+            rows[sel] = _rows(np.ascontiguousarray(b, a.dtype))
 
 
 def run_batch(cons, solver, opts, q0s, t, params, atol, rtol, lanes, mesh, progress,
