@@ -89,8 +89,8 @@ def kernel_options() -> dict:
     return {name: value for name, value in _OPTIONS if _accepted(name, value)}
 
 
-def kernel_jit(fun=None, *, static_argnames=()):
-    """``jax.jit(fun, static_argnames=...)`` with :func:`kernel_options`.
+def kernel_jit(fun=None, *, static_argnames=(), donate_argnames=()):
+    """``jax.jit(fun, static_argnames=..., donate_argnames=...)`` with :func:`kernel_options`.
 
     The options are decided at the first call, not at import: probing them initialises the XLA
     backend, which must wait until the user has set XLA_FLAGS (forced host devices, say). JAX
@@ -98,8 +98,9 @@ def kernel_jit(fun=None, *, static_argnames=()):
     jit, grad or vmap: any traced argument) goes to the plain ``jax.jit``, which inlines.
     """
     if fun is None:
-        return functools.partial(kernel_jit, static_argnames=static_argnames)
-    plain = jax.jit(fun, static_argnames=static_argnames)
+        return functools.partial(kernel_jit, static_argnames=static_argnames,
+                                 donate_argnames=donate_argnames)
+    plain = jax.jit(fun, static_argnames=static_argnames, donate_argnames=donate_argnames)
     compiled = {(): plain}
 
     @functools.wraps(fun)
@@ -109,6 +110,7 @@ def kernel_jit(fun=None, *, static_argnames=()):
         jitted = compiled.get(key)
         if jitted is None:
             jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
+                                             donate_argnames=donate_argnames,
                                              compiler_options=options)
         return _call_or_inline(jitted, plain, args, kwargs)[0]
 
@@ -380,7 +382,7 @@ def kernel_directory() -> str | None:
     return os.path.join(directory, KERNEL_DIR)
 
 
-def stored_kernel(fun=None, *, static_argnames=(), key=None):
+def stored_kernel(fun=None, *, static_argnames=(), key=None, donate_argnames=()):
     """:func:`kernel_jit`, whose traced and lowered program is also kept on disk when JAX's
     persistent compilation cache is on, so that a new process skips tracing and lowering too.
 
@@ -396,10 +398,11 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None):
     cache that is off takes the plain :func:`kernel_jit` path.
     """
     if fun is None:
-        return functools.partial(stored_kernel, static_argnames=static_argnames, key=key)
+        return functools.partial(stored_kernel, static_argnames=static_argnames, key=key,
+                                 donate_argnames=donate_argnames)
     import inspect
 
-    plain = kernel_jit(fun, static_argnames=static_argnames)
+    plain = kernel_jit(fun, static_argnames=static_argnames, donate_argnames=donate_argnames)
     signature = inspect.signature(fun)
     # in-process: (static arguments, tree, avals, options, ...) -> the loaded runner, or None
     # for what takes the plain path; a second call pays neither the key nor the file. The
@@ -427,8 +430,11 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None):
                 runner = runners[memo]
                 runners.move_to_end(memo)
         except KeyError:
+            donate = [i for i, d in enumerate(jax.tree_util.tree_leaves(
+                {k: jax.tree_util.tree_map(lambda _, k=k: k in donate_argnames, v)
+                 for k, v in dynamic.items()})) if d]
             runner = _runner(directory, fun, key, static, dynamic, tree, avals, leaves,
-                             options)
+                             options, tuple(donate))
             with lock:
                 runners[memo] = runner
                 while len(runners) > RUNNERS_KEPT:
@@ -445,7 +451,7 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None):
     return call
 
 
-def _runner(directory, fun, key, static, dynamic, tree, avals, leaves, options):
+def _runner(directory, fun, key, static, dynamic, tree, avals, leaves, options, donate=()):
     """The jit of a stored kernel's call for these arguments (loaded, or exported and
     written), or None when they take the plain path (not keyable, or not exportable)."""
     import hashlib
@@ -463,13 +469,14 @@ def _runner(directory, fun, key, static, dynamic, tree, avals, leaves, options):
     digest = hashlib.sha256(name.encode()).hexdigest()
     try:
         return _load_or_export(os.path.join(directory, digest), fun, static, tree, leaves,
-                               options)
+                               options, donate)
     except Exception:  # noqa: BLE001 - what cannot be exported runs as before; an error of
         return None  # the user's C is raised again by that path
 
 
-def _load_or_export(path, fun, static, tree, leaves, options):
-    """A jit of the stored kernel's call: loaded from ``path``, else exported and written."""
+def _load_or_export(path, fun, static, tree, leaves, options, donate=()):
+    """A jit of the stored kernel's call: loaded from ``path``, else exported and written;
+    ``donate``: the positions of the leaves whose buffers it may reuse."""
     import dataclasses
     import pickle
 
@@ -496,4 +503,4 @@ def _load_or_export(path, fun, static, tree, leaves, options):
         with open(tmp, "wb") as fh:
             pickle.dump(dataclasses.replace(exported, _get_vjp=None), fh)
         os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
-    return jax.jit(exported.call, compiler_options=options or None)
+    return jax.jit(exported.call, compiler_options=options or None, donate_argnums=donate)

@@ -695,3 +695,39 @@ def test_host_gather_and_scatter_are_fancy_indexing(rng):
                         strict=True):
             np.testing.assert_array_equal(x, y)
     assert not state.q_prev.flags.c_contiguous  # written in place, as it was
+
+
+def test_the_chunk_kernel_reuses_its_state_buffers(tmp_path, monkeypatch):
+    """The scheduler's kernel takes its chunk's state as donated buffers: its compiled program
+    copies none of them into the loop, a NumPy chunk stays as it was, and the results are
+    those of the kernel without donation; the same through the kernels kept on disk."""
+    from jaxmb.newton import _scheduler
+    from jaxmb.newton._kernel import Options, init_state, resolve_tolerances, run_lanes
+
+    m = jaxmb.models.seed_task4()
+    rng = np.random.default_rng(2)
+    q0s = np.column_stack([rng.uniform(1, 9, 256), rng.uniform(-1.5, 1.5, 256)])
+    solver = jaxmb.solvers.select(m.constraints, jnp.asarray(q0s[0]), 0.0, m.params)
+    opts = Options(max_iter=50, method="handoff")
+    atol, rtol = resolve_tolerances(q0s.dtype, None, None)
+    chunk = init_state(q0s, opts)
+    before = jax.tree_util.tree_map(np.copy, chunk)
+    args = (chunk, 0.0, m.params, atol, rtol, np.int32(0))
+    want = jax.jit(run_lanes, static_argnums=(0, 1, 2))(m.constraints, solver, opts, *args)
+    lowered = jax.jit(_scheduler._segment.__wrapped__, static_argnums=(0, 1, 2),
+                      donate_argnums=3).lower(m.constraints, solver, opts, *args)
+    entry = lowered.compile().as_text().split("ENTRY")[1]
+    assert " copy(" not in entry
+    for directory in (None, str(tmp_path)):
+        if directory:
+            from jaxmb import _compile
+
+            monkeypatch.setattr(_compile, "kernel_directory", lambda d=directory: d)
+        got = _scheduler._segment(m.constraints, solver, opts, *args)
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree_util.tree_leaves(chunk), jax.tree_util.tree_leaves(before),
+                        strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert os.listdir(tmp_path)  # the second call stored its kernel and ran it from there

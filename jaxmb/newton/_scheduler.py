@@ -135,7 +135,10 @@ def _segment_key(static, dynamic):
                       stable_key(static["solver"]), stable_key(static["opts"])])
 
 
-@stored_kernel(static_argnames=("cons", "solver", "opts"), key=_segment_key)
+# the chunk's state is donated: the while loop then runs in its buffers instead of copying
+# them in (eight copies a call, 0.07-0.1 ms of task 4's 0.3-0.4 ms for a call of no pass)
+@stored_kernel(static_argnames=("cons", "solver", "opts"), key=_segment_key,
+               donate_argnames=("state",))
 def _segment(cons, solver, opts, state, t, params, atol, rtol, exit_active):
     return run_lanes(cons, solver, opts, state, t, params, atol, rtol, exit_active)
 
