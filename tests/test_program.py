@@ -194,3 +194,16 @@ def test_functions_without_a_rule_keep_jaxs_derivatives():
     assert len(_conds(jax.make_jaxpr(g)(Q, T).jaxpr)) == 2
     for jac in (jax.jacfwd, jax.jacrev):
         np.testing.assert_allclose(jax.jit(jac(g))(Q, T), jax.jit(jac(fn))(Q, T), rtol=1e-15)
+
+
+def test_literal_arguments_are_never_taken_for_each_other():
+    """Functions of literals have no name of their own value: sin(2) and cos(3) are not
+    partners, and each is evaluated (the derivative of a constant is zero)."""
+    def fn(q, t):
+        return jnp.stack([jnp.sin(2.0) * q[0] + jnp.cos(3.0) * t, jnp.cos(q[1]) * jnp.sin(2.0)])
+
+    g = _replayed(fn, Q, T)
+    np.testing.assert_allclose(jax.jit(g)(Q, T), fn(Q, T), rtol=1e-15)
+    for jac in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(jax.jit(jac(g))(Q, T), jac(fn)(Q, T), rtol=1e-15,
+                                   atol=1e-16)

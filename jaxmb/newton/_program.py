@@ -224,12 +224,13 @@ def _stage(deferred, names, env, witness):
 def _ruled_values(eqns, names, env, witness):
     """:func:`_stage` for equations with rules: values buffered, tangents outside."""
     # a partner already among the values is read from there; others are evaluated with them
-    index = {_key(e, names): i for i, e in enumerate(eqns)}
+    index = {k: i for i, e in enumerate(eqns) if (k := _key(e, names)) is not None}
     partner = []
     for e in eqns:
         if e.primitive.name in _PARTNERS:
             k = _key(e, names, _PARTNERS[e.primitive.name])
-            partner.append(("value", index[k]) if k in index else ("own", None))
+            partner.append(("value", index[k]) if k is not None and k in index
+                           else ("own", None))
         else:
             partner.append((None, None))
     args = [[jnp.asarray(_read(env, v), v.aval.dtype) for v in e.invars] for e in eqns]
