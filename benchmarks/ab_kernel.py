@@ -23,7 +23,9 @@ the 10-link loop).
 
 ``--constant-t`` closes over t instead of passing it as an argument, as a user's jit around
 solve_batch with a literal time does; C's transcendental functions are then not buffered
-(see jaxmb/newton/_program.py). Needs git and a checkout of the repository.
+(see jaxmb/newton/_program.py). ``--batch B`` times whole ``solve_batch`` calls on B guesses
+instead (with ``--threads``; the scheduler, host work included), each package's own. Needs
+git and a checkout of the repository.
 """
 
 from __future__ import annotations
@@ -74,7 +76,8 @@ def import_working_tree(where: str):
 
 
 def kernel(pkg, model, q0s, t, method, constant_t):
-    """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end."""
+    """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end, and the arrays of its
+    result to compare."""
     K = importlib.import_module(pkg.__name__ + ".newton._kernel")
     cons, params = model.constraints, model.params
     solver = pkg.solvers.select(cons, q0s[0], t, params)
@@ -83,10 +86,22 @@ def kernel(pkg, model, q0s, t, method, constant_t):
     state = K.init_state(q0s, opts)
     if constant_t:
         fn = jax.jit(lambda st: K.run_lanes(cons, solver, opts, st, t, params, atol, rtol, 0))
-        return lambda: fn(state)
+        return lambda: fn(state)[:-1]
     fn = jax.jit(lambda st, t_: K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol, 0))
     t_arg = jnp.asarray(t, q0s.dtype)
-    return lambda: fn(state, t_arg)
+    return lambda: fn(state, t_arg)[:-1]
+
+
+def batch(pkg, model, q0s, t, method, threads):
+    """A ``solve_batch`` call of ``pkg`` on the host array ``q0s``, and its result's arrays."""
+    method = "auto" if method == "handoff" else method
+
+    def call():
+        sol = pkg.solve_batch(model.constraints, q0s, t, model.params, method=method,
+                              threads=threads)
+        return sol.q, sol.status, sol.iterations, sol.residual_norm
+
+    return call
 
 
 TUNABLES = "glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296"
@@ -103,6 +118,9 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=20)
     ap.add_argument("--method", default="newton", choices=("newton", "handoff", "lm"))
     ap.add_argument("--constant-t", action="store_true")
+    ap.add_argument("--batch", type=int, default=0,
+                    help="time solve_batch on this many guesses instead of one chunk")
+    ap.add_argument("--threads", type=int, default=None, help="solve_batch's threads")
     args = ap.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as where:
@@ -111,22 +129,29 @@ def main(argv=None):
         jaxmb = import_working_tree(where)
         from jaxmb_wt.newton._scheduler import DEFAULT_MEMORY, lanes_per_chunk
 
-        print(f"working tree against {args.against}; {args.rounds} rounds, the chunk run to "
-              "the end")
+        what = (f"solve_batch of {args.batch:,} guesses, threads={args.threads}" if args.batch
+                else "the chunk run to the end")
+        print(f"working tree against {args.against}; {args.rounds} rounds, {what}")
         for key in args.problems:
             prob = problems(jaxmb)[key]
             solver = jaxmb.solvers.select(prob.model.constraints, jnp.asarray(prob.model.q0),
                                           prob.t, prob.model.params)
             lanes = lanes_per_chunk(solver, 8, DEFAULT_MEMORY)  # solve_batch's chunk size
-            q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
-            calls = {name: kernel(pkg, problems(pkg)[key].model, q0s, prob.t, args.method,
-                                  args.constant_t)
-                     for name, pkg in (("new", jaxmb), ("old", other))}
+            if args.batch:
+                lanes = args.batch
+                q0s = np.asarray(prob.guesses(lanes, np.random.default_rng(0)))
+                calls = {name: batch(pkg, problems(pkg)[key].model, q0s, prob.t, args.method,
+                                     args.threads)
+                         for name, pkg in (("new", jaxmb), ("old", other))}
+            else:
+                q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
+                calls = {name: kernel(pkg, problems(pkg)[key].model, q0s, prob.t,
+                                      args.method, args.constant_t)
+                         for name, pkg in (("new", jaxmb), ("old", other))}
             outs = {name: jax.block_until_ready(call()) for name, call in calls.items()}
             same = all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
-                       for a, b in zip(jax.tree_util.tree_leaves(outs["new"][:-1]),
-                                       jax.tree_util.tree_leaves(outs["old"][:-1]),
-                                       strict=True))
+                       for a, b in zip(jax.tree_util.tree_leaves(outs["new"]),
+                                       jax.tree_util.tree_leaves(outs["old"]), strict=True))
             times = {name: [] for name in calls}
             for i in range(args.rounds):
                 for name in (("new", "old") if i % 2 == 0 else ("old", "new")):
@@ -135,7 +160,8 @@ def main(argv=None):
                     jax.block_until_ready(call())
                     times[name].append(time.perf_counter() - t0)
             new, old = (float(np.median(times[n])) for n in ("new", "old"))
-            print(f"  {prob.name:>24} ({lanes} lanes): new {new * 1e3:7.2f} ms, "
+            size = f"{lanes:,} guesses" if args.batch else f"{lanes} lanes"
+            print(f"  {prob.name:>24} ({size}): new {new * 1e3:7.2f} ms, "
                   f"old {old * 1e3:7.2f} ms, new / old {new / old:.2f}; "
                   f"results {'bitwise the same' if same else 'DIFFER'}", flush=True)
 
