@@ -378,7 +378,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
             for name in fields})
 
     def refill(c):
-        (st, *_), slot, nxt, queue = c
+        (st, r, rnorm, r_finite, _), slot, nxt, queue = c
         finished = (st.status != RUNNING) & (slot >= 0)
         # a finished lane's result; q_prev and the method's carry matter only while running
         queue = write_back(queue, st, finished, slot, _RESULT_FIELDS)
@@ -389,12 +389,13 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         fresh = init_state(queue.q[row], opts, k=queue.k[row])
         fresh = fresh._replace(status=queue.status[row])
         st = _where_lanes(load, fresh, st)
-        # C (and C_q) at every lane's q: the same values as carried where a lane was not
-        # loaded (the carry always holds them at the lane's q), and lanes have no common axis
-        # in the step solver's form of C_q
+        *rr, lin = _evaluated(f, solver, opts, joint, st.q)
+        r, rnorm, r_finite = _where_lanes(load, tuple(rr), (r, rnorm, r_finite))
+        # C_q is taken afresh at every lane (the step solver's form of it has no common lane
+        # axis to select on): at a lane not loaded, the C_q of the q it is at, as carried
         slot = jnp.where(load, src, jnp.where(finished, -1, slot))
         nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), count)
-        return (st, *_evaluated(f, solver, opts, joint, st.q)), slot, nxt, queue
+        return (st, r, rnorm, r_finite, lin), slot, nxt, queue
 
     def cond(c):
         (st, *_), _, nxt, _ = c
