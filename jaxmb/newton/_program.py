@@ -146,7 +146,7 @@ _TANGENTS = {
 _PARTNERS = {"sin": "cos", "cos": "sin", "sinh": "cosh", "cosh": "sinh"}
 # what a value's source may be looked through: it names the same value wherever it is traced
 _STRUCTURAL = frozenset({"slice", "squeeze", "reshape", "broadcast_in_dim",
-                         "convert_element_type", "copy", "copy_p"})
+                         "convert_element_type", "copy"})
 
 
 def _params_key(eqn):
