@@ -612,22 +612,24 @@ def test_c_and_c_q_from_one_evaluation_take_the_same_steps(monkeypatch):
         seen.append(out[2])
         return out
 
+    def fresh(cons):
+        """The same C in a new wrapper: its kernels are traced anew, not taken from a cache."""
+        return jaxmb.Constraints(lambda q, t, p, f=cons.fn: f(q, t, p))
+
     monkeypatch.setattr(_kernel, "_lane_functions", spy)
-    jax.clear_caches()  # the kernels are traced here, not taken from earlier tests
     results = []
     for method, damped in (("auto", False), ("newton", True)):
         for cons, q0s, params in cases:
-            results.append(jaxmb.solve_batch(cons, q0s, 0.0, params, method=method,
+            results.append(jaxmb.solve_batch(fresh(cons), q0s, 0.0, params, method=method,
                                              damped=damped, threads=1))
     assert seen and all(seen)  # solve_batch's kernels take t traced: one evaluation
     seen.clear()
     monkeypatch.setattr(_kernel, "buffers", lambda closed: False)
-    jax.clear_caches()
     i = 0
     for method, damped in (("auto", False), ("newton", True)):
         for cons, q0s, params in cases:
-            other = jaxmb.solve_batch(cons, q0s, 0.0, params, method=method, damped=damped,
-                                      threads=1)
+            other = jaxmb.solve_batch(fresh(cons), q0s, 0.0, params, method=method,
+                                      damped=damped, threads=1)
             ref = results[i]
             i += 1
             np.testing.assert_array_equal(np.asarray(other.status), np.asarray(ref.status))
