@@ -134,9 +134,6 @@ def main(argv=None):
         print(f"working tree against {args.against}; {args.rounds} rounds, {what}")
         for key in args.problems:
             prob = problems(jaxmb)[key]
-            solver = jaxmb.solvers.select(prob.model.constraints, jnp.asarray(prob.model.q0),
-                                          prob.t, prob.model.params)
-            lanes = lanes_per_chunk(solver, 8, DEFAULT_MEMORY)  # solve_batch's chunk size
             if args.batch:
                 lanes = args.batch
                 q0s = np.asarray(prob.guesses(lanes, np.random.default_rng(0)))
@@ -144,6 +141,10 @@ def main(argv=None):
                                      args.threads)
                          for name, pkg in (("new", jaxmb), ("old", other))}
             else:
+                solver = jaxmb.solvers.select(prob.model.constraints,
+                                              jnp.asarray(prob.model.q0), prob.t,
+                                              prob.model.params)
+                lanes = lanes_per_chunk(solver, 8, DEFAULT_MEMORY)  # solve_batch's chunk size
                 q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
                 calls = {name: kernel(pkg, problems(pkg)[key].model, q0s, prob.t,
                                       args.method, args.constant_t)

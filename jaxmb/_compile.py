@@ -114,6 +114,7 @@ def kernel_jit(fun=None, *, static_argnames=(), donate_argnames=()):
                                              compiler_options=options)
         return _call_or_inline(jitted, plain, args, kwargs)[0]
 
+    call.lower = plain.lower  # the program as jit lowers it (without the compiler options)
     return call
 
 
@@ -448,6 +449,7 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None, donate_argnames=())
         return _call_or_inline(lambda *_, **__: runner(*leaves), plain, args, kwargs)[0]
 
     call.cached_runners = lambda: len(runners)
+    call.lower = plain.lower
     return call
 
 

@@ -616,28 +616,23 @@ def test_c_and_c_q_from_one_evaluation_take_the_same_steps(monkeypatch):
         """The same C in a new wrapper: its kernels are traced anew, not taken from a cache."""
         return jaxmb.Constraints(lambda q, t, p, f=cons.fn: f(q, t, p))
 
+    def solve_all():
+        return [jaxmb.solve_batch(fresh(cons), q0s, 0.0, params, method=method, damped=damped,
+                                  threads=1)
+                for method, damped in (("auto", False), ("newton", True))
+                for cons, q0s, params in cases]
+
     monkeypatch.setattr(_kernel, "_lane_functions", spy)
-    results = []
-    for method, damped in (("auto", False), ("newton", True)):
-        for cons, q0s, params in cases:
-            results.append(jaxmb.solve_batch(fresh(cons), q0s, 0.0, params, method=method,
-                                             damped=damped, threads=1))
+    results = solve_all()
     assert seen and all(seen)  # solve_batch's kernels take t traced: one evaluation
     seen.clear()
     monkeypatch.setattr(_kernel, "buffers", lambda closed: False)
-    i = 0
-    for method, damped in (("auto", False), ("newton", True)):
-        for cons, q0s, params in cases:
-            other = jaxmb.solve_batch(fresh(cons), q0s, 0.0, params, method=method,
-                                      damped=damped, threads=1)
-            ref = results[i]
-            i += 1
-            np.testing.assert_array_equal(np.asarray(other.status), np.asarray(ref.status))
-            np.testing.assert_array_equal(np.asarray(other.iterations),
-                                          np.asarray(ref.iterations))
-            np.testing.assert_allclose(np.asarray(other.q), np.asarray(ref.q), rtol=1e-13,
-                                       atol=1e-14)
-            assert np.mean(np.asarray(ref.status) == Status.CONVERGED) > 0.5
+    for other, ref in zip(solve_all(), results, strict=True):
+        np.testing.assert_array_equal(np.asarray(other.status), np.asarray(ref.status))
+        np.testing.assert_array_equal(np.asarray(other.iterations), np.asarray(ref.iterations))
+        np.testing.assert_allclose(np.asarray(other.q), np.asarray(ref.q), rtol=1e-13,
+                                   atol=1e-14)
+        assert np.mean(np.asarray(ref.status) == Status.CONVERGED) > 0.5
     assert seen and not any(seen)
 
 
@@ -716,8 +711,7 @@ def test_the_chunk_kernel_reuses_its_state_buffers(tmp_path, monkeypatch):
     before = jax.tree_util.tree_map(np.copy, chunk)
     args = (chunk, 0.0, m.params, atol, rtol, np.int32(0))
     want = jax.jit(run_lanes, static_argnums=(0, 1, 2))(m.constraints, solver, opts, *args)
-    lowered = jax.jit(_scheduler._segment.__wrapped__, static_argnums=(0, 1, 2),
-                      donate_argnums=3).lower(m.constraints, solver, opts, *args)
+    lowered = _scheduler._segment.lower(m.constraints, solver, opts, *args)
     entry = lowered.compile().as_text().split("ENTRY")[1]
     assert " copy(" not in entry
     for directory in (None, str(tmp_path)):

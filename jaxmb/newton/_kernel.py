@@ -100,10 +100,14 @@ def _inf_norm(x):
     return jnp.max(jnp.abs(x)) if x.size else jnp.zeros((), x.dtype)
 
 
+def _described(r):
+    """C of one lane with its max-norm and whether it is finite."""
+    return r, _inf_norm(r), jnp.all(jnp.isfinite(r))
+
+
 def _residual(f, q):
     """C at q, its max-norm and whether it is finite (one lane)."""
-    r = f(q)
-    return r, _inf_norm(r), jnp.all(jnp.isfinite(r))
+    return _described(f(q))
 
 
 def _tolerance(atol, rtol, scale, q):
@@ -159,8 +163,7 @@ def _evaluated(f, solver: StepSolver, opts: Options, joint, q):
     if opts.method == "lm" or not joint:
         return (*jax.vmap(lambda x: _residual(f, x))(q), None)
     r, lin = solver.value_and_linearize(f, q)
-    r = r.astype(q.dtype)
-    return r, jax.vmap(_inf_norm)(r), jnp.all(jnp.isfinite(r), axis=1), lin
+    return (*jax.vmap(_described)(r), lin)
 
 
 class Watch(NamedTuple):
