@@ -25,6 +25,7 @@ import numpy as np
 from .. import solvers
 from .._compile import abstract_key, jaxpr_key
 from ..solvers import StepSolver
+from ..solvers._base import max_and_finite
 from ._lm import init_lm, lm_pass
 from ._program import buffered, buffers, flatten, replay
 from ._types import HANDOFF, RUNNING, Status, default_tolerances, first_true
@@ -101,8 +102,8 @@ def _inf_norm(x):
 
 
 def _described(r):
-    """C of one lane with its max-norm and whether it is finite."""
-    return r, _inf_norm(r), jnp.all(jnp.isfinite(r))
+    """C of one lane with its max-norm and whether it is finite (one pass for both)."""
+    return (r, *max_and_finite(jnp.abs(r), tuple(range(r.ndim))))
 
 
 def _residual(f, q):
@@ -321,8 +322,15 @@ def _where_lanes(mask, new, old):
         lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), new, old)
 
 
+def _count(mask):
+    """The number of true lanes of ``mask``. Summed in float32, exact below 2**24 lanes: XLA:CPU
+    splits an integer sum over a chunk into a tree of three reductions, each a kernel of its
+    own to compile and launch, where a float sum is one."""
+    return jnp.sum(mask, dtype=jnp.float32).astype(jnp.int32)
+
+
 def _running(status):
-    return jnp.sum((status == RUNNING).astype(jnp.int32))
+    return _count(status == RUNNING)
 
 
 def _pass(f, solver, opts, tolerance, joint, carry):
@@ -397,7 +405,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         # C_q is taken afresh at every lane (the step solver's form of it has no common lane
         # axis to select on): at a lane not loaded, the C_q of the q it is at, as carried
         slot = jnp.where(load, src, jnp.where(finished, -1, slot))
-        nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), count)
+        nxt = jnp.minimum(nxt + _count(finished), count)
         return (st, r, rnorm, r_finite, lin), slot, nxt, queue
 
     def cond(c):
@@ -408,7 +416,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     def body(c):
         lanes_c, slot, nxt, queue = c
         st = lanes_c[0]
-        n_finished = jnp.sum((st.status != RUNNING) & (slot >= 0), dtype=jnp.int32)
+        n_finished = _count((st.status != RUNNING) & (slot >= 0))
         idle = _running(st.status) == 0
         c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
                          lambda c: c, c)

@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Linearization", "StepSolver", "eliminate", "gauss", "pivot_is_small", "reciprocal",
+__all__ = ["Linearization", "StepSolver", "eliminate", "gauss", "max_and_finite",
+           "pivot_is_small", "reciprocal",
            "row_norms", "take"]
 
 
@@ -112,6 +113,15 @@ def row_norms(A, axis=-1):
     return jax.lax.reduce((a, a), (zero, zero),
                           lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])),
                           (axis % A.ndim,))
+
+
+def max_and_finite(a, axis):
+    """(max a, whether every a is finite) along ``axis`` (an int or a tuple), in one pass (a
+    variadic reduce), for ``a >= 0`` (|C|, row sums of |C_q|): a NaN makes the maximum NaN. Over
+    no entries, (0, True)."""
+    axes = tuple(x % a.ndim for x in (axis if isinstance(axis, tuple) else (axis,)))
+    return jax.lax.reduce((a, jnp.isfinite(a)), (jnp.zeros((), a.dtype), jnp.ones((), bool)),
+                          lambda x, y: (jnp.maximum(x[0], y[0]), x[1] & y[1]), axes)
 
 
 def pivot_is_small(pivot, n):

@@ -16,7 +16,15 @@ import jax
 import jax.numpy as jnp
 
 from ..constraints import jacobian_of
-from ._base import Linearization, StepSolver, gauss, pivot_is_small, reciprocal, row_norms
+from ._base import (
+    Linearization,
+    StepSolver,
+    gauss,
+    max_and_finite,
+    pivot_is_small,
+    reciprocal,
+    row_norms,
+)
 
 __all__ = ["LU", "DenseLU", "DenseSolver", "SmallDense", "dense_lane_words",
            "dense_linearization", "equilibrate", "lu_apply", "lu_factor", "lu_solve", "rcond"]
@@ -49,8 +57,7 @@ def _linearization(J):
         zero = jnp.zeros((B,), J.dtype)
         return Linearization((J, jnp.zeros((B, m), J.dtype)), zero, jnp.ones((B,), bool))
     row_sum, row_max = row_norms(J)
-    return Linearization((J, row_max), jnp.max(row_sum, axis=1),
-                         jnp.all(jnp.isfinite(row_sum), axis=1))
+    return Linearization((J, row_max), *max_and_finite(row_sum, 1))
 
 
 def equilibrate(J, row_max=None):

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._base import Linearization, StepSolver, reciprocal, row_norms, take
+from ._base import Linearization, StepSolver, max_and_finite, reciprocal, row_norms, take
 from ._ordering import entries
 
 __all__ = ["PatternSolver"]
@@ -67,8 +67,7 @@ class PatternSolver(StepSolver):
         E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), at)
         absE = jnp.concatenate([jnp.abs(E), jnp.zeros((1,) + E.shape[1:], dtype)])
         row_sum, row_max = row_norms(absE[lay.by_row], axis=1)  # (m, B) each
-        finite = jnp.all(jnp.isfinite(row_sum), axis=0)
-        return C, Linearization((E, absE, row_max), jnp.max(row_sum, axis=0), finite)
+        return C, Linearization((E, absE, row_max), *max_and_finite(row_sum, 0))
 
     def scaled(self, lin):
         """(entries of C_q with rows, then columns, scaled to unit max-norm, zero on
