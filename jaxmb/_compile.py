@@ -24,7 +24,8 @@ The options:
 
 Both were measured on jaxlib 0.10 (:data:`MEASURED_ON`); XLA's CPU backend changes between
 releases, so another jaxlib gets neither (its defaults, and nothing timed), until someone
-measures again. On a measured jaxlib each option is also probed once (a tiny compile). Set the
+measures again. An option that the compiler refuses (a release without it) is left out from
+the first compile that names it in its error, which is then made again without it. Set the
 environment variable ``JAXMB_XLA_DEFAULTS=1`` to compile with XLA's defaults anyway (read at
 each call, so it can be switched in a running process).
 """
@@ -71,22 +72,26 @@ def _jaxlib_release() -> str:
         return ""
 
 
-@functools.cache
-def _accepted(name, value):
-    """Whether this jax/jaxlib compiles a function with compiler option name=value."""
-    try:
-        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
-    except Exception:  # noqa: BLE001 - an unknown option fails as TypeError or XlaRuntimeError
-        return False
-    return True
+_REFUSED: set = set()  # names of the options a compile in this process refused
+
+
+def _refused(err, options) -> bool:
+    """Whether ``err``, raised by a call compiled with ``options``, is the compiler refusing
+    some of them ("No such compile option: 'name'", or a value of the wrong type): those are
+    left out of every later compile. Checked at the kernels' own compiles rather than by
+    compiling a probe, which cost every new process 20-40 ms."""
+    text = str(err)
+    names = {name for name in options if name in text}
+    _REFUSED.update(names)
+    return bool(names)
 
 
 def kernel_options() -> dict:
     """The XLA compiler options jaxmb compiles its kernels with (empty unless
-    :func:`tuning`)."""
+    :func:`tuning`; without those a compile has refused)."""
     if not tuning():
         return {}
-    return {name: value for name, value in _OPTIONS if _accepted(name, value)}
+    return {name: value for name, value in _OPTIONS if name not in _REFUSED}
 
 
 def kernel_jit(fun=None, *, static_argnames=(), donate_argnames=()):
@@ -105,14 +110,19 @@ def kernel_jit(fun=None, *, static_argnames=(), donate_argnames=()):
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        options = {} if is_traced(args, kwargs) else kernel_options()
-        key = tuple(sorted(options.items()))
-        jitted = compiled.get(key)
-        if jitted is None:
-            jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
-                                             donate_argnames=donate_argnames,
-                                             compiler_options=options)
-        return _call_or_inline(jitted, plain, args, kwargs)[0]
+        while True:  # each refusal leaves out at least one option
+            options = {} if is_traced(args, kwargs) else kernel_options()
+            key = tuple(sorted(options.items()))
+            jitted = compiled.get(key)
+            if jitted is None:
+                jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
+                                                 donate_argnames=donate_argnames,
+                                                 compiler_options=options)
+            try:
+                return _call_or_inline(jitted, plain, args, kwargs)[0]
+            except Exception as err:  # a refused option fails before anything ran or donated
+                if not options or not _refused(err, options):
+                    raise
 
     call.lower = plain.lower  # the program as jit lowers it (without the compiler options)
     return call
@@ -155,7 +165,7 @@ class _Tuned:
         base = kernel_options()
         out = {}
         for name, extra in self._variants:
-            if all(_accepted(k, v) for k, v in extra):
+            if not any(k in _REFUSED for k, _ in extra):
                 out[name] = {**base, **dict(extra)}
         return out
 
@@ -167,7 +177,12 @@ class _Tuned:
         if jitted is None:
             jitted = self._compiled[key] = (
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
-        out, compiled = _call_or_inline(jitted, self._plain, args)
+        try:
+            out, compiled = _call_or_inline(jitted, self._plain, args)
+        except Exception as err:  # noqa: BLE001 - re-raised unless an option was refused
+            if not options or not _refused(err, options):
+                raise
+            return self._call({k: v for k, v in options.items() if k not in _REFUSED}, args)
         return out, compiled and not is_traced(out)
 
     def __call__(self, *args):
@@ -446,7 +461,12 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None, donate_argnames=())
             return plain(*args, **kwargs)
         # the stored program keeps the result's tree structure; under a user's jit (concrete
         # arguments) a runner with compiler options cannot nest, and the plain kernel inlines
-        return _call_or_inline(lambda *_, **__: runner(*leaves), plain, args, kwargs)[0]
+        try:
+            return _call_or_inline(lambda *_, **__: runner(*leaves), plain, args, kwargs)[0]
+        except Exception as err:  # a refused option: again, without it (another runner)
+            if not options or not _refused(err, options):
+                raise
+            return call(*args, **kwargs)
 
     call.cached_runners = lambda: len(runners)
     call.lower = plain.lower

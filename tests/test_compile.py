@@ -264,3 +264,66 @@ def test_a_stored_kernel_keeps_only_its_recent_runners(tmp_path, monkeypatch):
     assert len(list(tmp_path.iterdir())) == 5  # every one was stored
     np.testing.assert_allclose(scaled_sine(x, 0), np.zeros(5))  # dropped, loaded again
     assert scaled_sine.cached_runners() == 2
+
+
+_NO_SUCH = ("xla_cpu_no_such_option_in_any_release", True)
+
+
+def _with_a_refused_option(monkeypatch):
+    """Options as on a jaxlib that knows one of jaxmb's options and not the other: the
+    compiler refuses it at the first compile that asks for it."""
+    monkeypatch.setattr(_compile, "tuning", lambda: True)
+    monkeypatch.setattr(_compile, "_OPTIONS", (*_compile._OPTIONS, _NO_SUCH))
+    monkeypatch.setattr(_compile, "_REFUSED", set())
+
+
+def test_a_refused_option_is_left_out_and_the_kernel_compiled_without_it(monkeypatch):
+    m, q0s = _slider_crank_batch(40)
+    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
+    ref = jaxmb.solve_batch(m.constraints, q0s, 0.3, m.params)
+    monkeypatch.delenv("JAXMB_XLA_DEFAULTS")
+    _with_a_refused_option(monkeypatch)
+    assert _NO_SUCH[0] in _compile.kernel_options()
+    got = jaxmb.solve_batch(m.constraints, q0s, 0.3, m.params)
+    assert _compile._REFUSED == {_NO_SUCH[0]}
+    assert _compile.kernel_options() == dict(_compile._OPTIONS[:-1])  # the known one stays
+    np.testing.assert_array_equal(np.asarray(got.status), np.asarray(ref.status))
+    np.testing.assert_allclose(np.asarray(got.q), np.asarray(ref.q), rtol=0, atol=1e-13)
+
+
+def test_a_refused_option_in_a_stored_kernel_and_a_tuned_function(tmp_path, monkeypatch):
+    import functools
+
+    _with_a_refused_option(monkeypatch)
+    monkeypatch.setattr(_compile, "kernel_directory", lambda: str(tmp_path))
+
+    @functools.partial(_compile.stored_kernel, static_argnames=("k",))
+    def scaled_sine(x, k):
+        return jnp.sin(x) * k
+
+    x = jnp.linspace(0.0, 1.0, 5)
+    np.testing.assert_allclose(scaled_sine(x, 3), 3 * np.sin(np.linspace(0.0, 1.0, 5)),
+                               rtol=1e-15)
+    assert _compile._REFUSED == {_NO_SUCH[0]}
+    monkeypatch.setattr(_compile, "_REFUSED", set())
+    tuned = _compile.tuned_jit(lambda x: jnp.cos(x) * 2.0,
+                               variants=(("default", ()), ("unknown", (_NO_SUCH,))))
+    np.testing.assert_allclose(tuned(x), 2 * np.cos(np.linspace(0.0, 1.0, 5)), rtol=1e-15)
+    assert _NO_SUCH[0] in _compile._REFUSED
+    assert "unknown" not in tuned.variants() and "default" in tuned.variants()
+
+
+def test_an_error_that_names_no_option_is_raised_as_it_was(monkeypatch):
+    _with_a_refused_option(monkeypatch)
+
+    @_compile.kernel_jit
+    def bad(x):
+        raise ValueError("the user's own error")
+
+    try:
+        bad(jnp.ones(3))
+    except ValueError as err:
+        assert "the user's own error" in str(err)
+    else:
+        raise AssertionError("the error was swallowed")
+    assert not _compile._REFUSED
