@@ -167,6 +167,20 @@ def _evaluated(f, solver: StepSolver, opts: Options, joint, q):
     return (*jax.vmap(_described)(r), lin)
 
 
+@functools.partial(jax.jit, static_argnames=("cons", "solver", "opts"))
+def _joint_evaluated(q, t, params, cons, solver, opts):
+    return _evaluated(_lane_functions(cons, t, params, None, None, q)[0], solver, opts, True, q)
+
+
+def _evaluator(cons, solver: StepSolver, opts: Options, f, joint, t, params):
+    """:func:`_evaluated` as a function of the lanes' q. Where C and C_q come from one
+    evaluation, a jit of it: a kernel evaluates at its first lanes and at every trial point,
+    and the jit is traced and lowered once for both (XLA inlines it)."""
+    if opts.method == "lm" or not joint:
+        return lambda q: _evaluated(f, solver, opts, joint, q)
+    return lambda q: _joint_evaluated(q, t, params, cons=cons, solver=solver, opts=opts)
+
+
 class Watch(NamedTuple):
     """Per-lane carry of Newton passes that may hand a lane over (``"handoff"``): the
     smallest max|C| so far and the passes since it last improved."""
@@ -247,9 +261,9 @@ def _lane_apply(st: State, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, d: D
         d.stepped | r_finite
 
 
-def _newton_pass(f, solver, opts, joint, st, r, rnorm, r_finite, lin, tolerance):
+def _newton_pass(f, solver, opts, evaluate, st, r, rnorm, r_finite, lin, tolerance):
     """A Newton pass of every lane of ``st`` from C and C_q (``lin``, None: formed here) at its
-    q: the new state, and C (its max-norms, finiteness) and C_q (with ``joint``) at the
+    q: the new state, and C (its max-norms, finiteness) and C_q (``evaluate``) at the
     lanes' new q.
 
     C_q is that of the trial point for every lane: a lane still running after the pass has
@@ -258,7 +272,7 @@ def _newton_pass(f, solver, opts, joint, st, r, rnorm, r_finite, lin, tolerance)
     tol = jax.vmap(tolerance)(lin.scale, st.q)
     dq, singular = solver.solve(lin, -r, tol)
     q_new = jax.vmap(lambda *a: _lane_step(f, opts, *a))(st.q, r, dq)
-    r_new, rnorm_new, r_new_finite, lin_new = _evaluated(f, solver, opts, joint, q_new)
+    r_new, rnorm_new, r_new_finite, lin_new = evaluate(q_new)
     # the decision feeds every field's update: computed once, as buffers
     decision = buffered(lambda a: jax.vmap(lambda *x: _lane_decide(opts, *x))(*a),
                         (st, rnorm, r_finite, tol, singular, lin.finite, q_new, rnorm_new,
@@ -333,7 +347,7 @@ def _running(status):
     return _count(status == RUNNING)
 
 
-def _pass(f, solver, opts, tolerance, joint, carry):
+def _pass(f, solver, opts, tolerance, evaluate, carry):
     """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite, C_q) (see
     :func:`_evaluated`); finished lanes are carried unchanged."""
     st, r, rnorm, r_finite, lin = carry
@@ -344,7 +358,7 @@ def _pass(f, solver, opts, tolerance, joint, carry):
         return (*_where_lanes(active, new, (st, r, rnorm, r_finite)), None)
     # a Newton pass leaves a finished lane as it is by itself (no second masking), except the
     # residual, zeroed above where not finite
-    new, r2, rn2, rf2, lin2 = _newton_pass(f, solver, opts, joint, *carry, lin, tolerance)
+    new, r2, rn2, rf2, lin2 = _newton_pass(f, solver, opts, evaluate, *carry, lin, tolerance)
     return new, jnp.where(active[:, None], r2, r), rn2, rf2, lin2
 
 
@@ -353,13 +367,14 @@ def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, 
     """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
     are (then the caller repacks the running ones into fewer lanes)."""
     f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, state.q)
+    evaluate = _evaluator(cons, solver, opts, f, joint, t, params)
 
     def cond(carry):
         count = _running(carry[0].status)
         return (count > 0) & (count > exit_active)
 
-    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, joint, c),
-                              (state, *_evaluated(f, solver, opts, joint, state.q)))[0]
+    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, evaluate, c),
+                              (state, *evaluate(state.q)))[0]
 
 
 _RESULT_FIELDS = ("q", "k", "status", "residual_norm", "step_norm")
@@ -378,6 +393,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     lane waits for a chunk's slowest guess while the queue has work.
     """
     f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, queue.q)
+    evaluate = _evaluator(cons, solver, opts, f, joint, t, params)
     S = queue.q.shape[0]
     count = jnp.minimum(jnp.asarray(count, jnp.int32), S)
 
@@ -400,7 +416,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         fresh = init_state(queue.q[row], opts, k=queue.k[row])
         fresh = fresh._replace(status=queue.status[row])
         st = _where_lanes(load, fresh, st)
-        *rr, lin = _evaluated(f, solver, opts, joint, st.q)
+        *rr, lin = evaluate(st.q)
         r, rnorm, r_finite = _where_lanes(load, tuple(rr), (r, rnorm, r_finite))
         # C_q is taken afresh at every lane (the step solver's form of it has no common lane
         # axis to select on): at a lane not loaded, the C_q of the q it is at, as carried
@@ -421,7 +437,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
                          lambda c: c, c)
         lanes_c, slot, nxt, queue = c
-        return _pass(f, solver, opts, tolerance, joint, lanes_c), slot, nxt, queue
+        return _pass(f, solver, opts, tolerance, evaluate, lanes_c), slot, nxt, queue
 
     slot = jnp.arange(lanes, dtype=jnp.int32)
     first = jax.tree_util.tree_map(lambda a: a[:lanes], queue)
@@ -429,7 +445,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     first = first._replace(status=jnp.where(loaded, first.status, Status.CONVERGED))
     slot = jnp.where(loaded, slot, -1)
     nxt = jnp.minimum(jnp.asarray(lanes, jnp.int32), count)
-    c = ((first, *_evaluated(f, solver, opts, joint, first.q)), slot, nxt, queue)
+    c = ((first, *evaluate(first.q)), slot, nxt, queue)
     (st, *_), slot, _, queue = jax.lax.while_loop(cond, body, c)
     return write_back(queue, st, slot >= 0, slot)
 
