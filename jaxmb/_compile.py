@@ -179,7 +179,7 @@ class _Tuned:
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
         try:
             out, compiled = _call_or_inline(jitted, self._plain, args)
-        except Exception as err:  # noqa: BLE001 - re-raised unless an option was refused
+        except Exception as err:  # re-raised unless an option was refused
             if not options or not _refused(err, options):
                 raise
             return self._call({k: v for k, v in options.items() if k not in _REFUSED}, args)

@@ -664,3 +664,25 @@ def test_saddle_solve_under_vmap_and_its_derivatives(rng):
     h = 1e-6
     fd = (np.sum(np.asarray(x_of(h)) ** 2) - np.sum(np.asarray(x_of(-h)) ** 2)) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_max_and_finite_is_numpys_max_and_isfinite(dtype):
+    """The kernel's one-pass (max |x|, all finite) against NumPy, with a NaN and an inf in
+    some rows, over an axis, a tuple of axes and no entries, under jit and vmap."""
+    from jaxmb.solvers._base import max_and_finite
+
+    rng = np.random.default_rng(3)
+    a = np.abs(rng.normal(size=(6, 5))).astype(dtype)
+    a[1, 2], a[3, 0], a[3, 4] = np.nan, np.inf, np.nan
+    for axis in (0, 1, -1, (0, 1)):
+        got_max, got_fin = jax.jit(lambda x, axis=axis: max_and_finite(x, axis))(a)
+        np.testing.assert_array_equal(np.asarray(got_max), np.max(a, axis=axis))  # NaN-propagating
+        np.testing.assert_array_equal(np.asarray(got_fin), np.all(np.isfinite(a), axis=axis))
+        assert got_max.dtype == dtype
+    rows_max, rows_fin = jax.vmap(lambda x: max_and_finite(x, 0))(a)
+    np.testing.assert_array_equal(np.asarray(rows_max), np.max(a, axis=1))
+    np.testing.assert_array_equal(np.asarray(rows_fin), np.all(np.isfinite(a), axis=1))
+    empty_max, empty_fin = max_and_finite(np.zeros((4, 0), dtype), 1)
+    np.testing.assert_array_equal(np.asarray(empty_max), np.zeros(4))
+    assert np.asarray(empty_fin).all()
