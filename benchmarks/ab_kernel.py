@@ -13,6 +13,7 @@ Usage:
   python benchmarks/ab_kernel.py --against HEAD~1
   python benchmarks/ab_kernel.py --against main --problems slider_crank --rounds 30
   python benchmarks/ab_kernel.py --against HEAD --constant-t   # t as a literal under the jit
+  python benchmarks/ab_kernel.py --against c90dbf8 --compile --method handoff --rounds 24
 
 On Linux the script runs itself again with glibc's malloc told to keep freed memory
 (GLIBC_TUNABLES mmap_threshold and trim_threshold at 1 and 4 GiB): two executables taking
@@ -24,8 +25,9 @@ the 10-link loop).
 ``--constant-t`` closes over t instead of passing it as an argument, as a user's jit around
 solve_batch with a literal time does; C's transcendental functions are then not buffered
 (see jaxmb/newton/_program.py). ``--batch B`` times whole ``solve_batch`` calls on B guesses
-instead (with ``--threads``; the scheduler, host work included), each package's own. Needs
-git and a checkout of the repository.
+instead (with ``--threads``; the scheduler, host work included), each package's own.
+``--compile`` times tracing, lowering and compiling each kernel from nothing instead (JAX's
+caches cleared before each), taking turns. Needs git and a checkout of the repository.
 """
 
 from __future__ import annotations
@@ -92,6 +94,32 @@ def kernel(pkg, model, q0s, t, method, constant_t):
     return lambda: fn(state, t_arg)[:-1]
 
 
+def compile_time(pkg, model, q0s, t, method):
+    """A function that traces, lowers and compiles ``pkg``'s kernel for the chunk ``q0s`` from
+    nothing (JAX's caches cleared, a new jit, the package's compiler options) and returns
+    (seconds to trace and lower, seconds to compile)."""
+    K = importlib.import_module(pkg.__name__ + ".newton._kernel")
+    C = importlib.import_module(pkg.__name__ + "._compile")
+    cons, params = model.constraints, model.params
+    solver = pkg.solvers.select(cons, q0s[0], t, params)
+    opts = K.Options(max_iter=50, method=method)
+    atol, rtol = K.resolve_tolerances(q0s.dtype, 1e-10, 0.0)
+    state = K.init_state(q0s, opts)
+    t_arg = jnp.asarray(t, q0s.dtype)
+
+    def once():
+        jax.clear_caches()
+        fn = jax.jit(lambda st, t_: K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol,
+                                                0), compiler_options=C.kernel_options())
+        start = time.perf_counter()
+        lowered = fn.lower(state, t_arg)
+        mid = time.perf_counter()
+        lowered.compile()
+        return mid - start, time.perf_counter() - mid
+
+    return once
+
+
 def batch(pkg, model, q0s, t, method, threads):
     """A ``solve_batch`` call of ``pkg`` on the host array ``q0s``, and its result's arrays."""
     method = "auto" if method == "handoff" else method
@@ -121,6 +149,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=0,
                     help="time solve_batch on this many guesses instead of one chunk")
     ap.add_argument("--threads", type=int, default=None, help="solve_batch's threads")
+    ap.add_argument("--compile", action="store_true",
+                    help="time tracing, lowering and compiling the kernels instead")
     args = ap.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as where:
@@ -129,11 +159,15 @@ def main(argv=None):
         jaxmb = import_working_tree(where)
         from jaxmb_wt.newton._scheduler import DEFAULT_MEMORY, lanes_per_chunk
 
-        what = (f"solve_batch of {args.batch:,} guesses, threads={args.threads}" if args.batch
-                else "the chunk run to the end")
+        what = ("trace, lower and compile of the kernel" if args.compile
+                else f"solve_batch of {args.batch:,} guesses, threads={args.threads}"
+                if args.batch else "the chunk run to the end")
         print(f"working tree against {args.against}; {args.rounds} rounds, {what}")
         for key in args.problems:
             prob = problems(jaxmb)[key]
+            if args.compile:
+                _compare_compiles(args, prob, jaxmb, other, key, lanes_per_chunk, DEFAULT_MEMORY)
+                continue
             if args.batch:
                 lanes = args.batch
                 q0s = np.asarray(prob.guesses(lanes, np.random.default_rng(0)))
@@ -165,6 +199,26 @@ def main(argv=None):
             print(f"  {prob.name:>24} ({size}): new {new * 1e3:7.2f} ms, "
                   f"old {old * 1e3:7.2f} ms, new / old {new / old:.2f}; "
                   f"results {'bitwise the same' if same else 'DIFFER'}", flush=True)
+
+
+def _compare_compiles(args, prob, new_pkg, old_pkg, key, lanes_per_chunk, memory):
+    """Medians and minima of both kernels' trace+lower and compile times, taking turns."""
+    solver = new_pkg.solvers.select(prob.model.constraints, jnp.asarray(prob.model.q0), prob.t,
+                                    prob.model.params)
+    lanes = lanes_per_chunk(solver, 8, memory)
+    q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
+    fns = {name: compile_time(pkg, problems(pkg)[key].model, q0s, prob.t, args.method)
+           for name, pkg in (("new", new_pkg), ("old", old_pkg))}
+    times = {name: [] for name in fns}
+    for i in range(args.rounds):
+        for name in (("new", "old") if i % 2 == 0 else ("old", "new")):
+            times[name].append(fns[name]())
+    out = []
+    for name in ("new", "old"):
+        a = np.asarray(times[name])
+        out.append(f"{name} trace+lower {np.median(a[:, 0]):.3f} s (min {a[:, 0].min():.3f}), "
+                   f"compile {np.median(a[:, 1]):.3f} s (min {a[:, 1].min():.3f})")
+    print(f"  {prob.name:>24} ({lanes} lanes): " + "; ".join(out), flush=True)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,12 @@ warm. The guesses and the solver's settings are those of `benchmarks/newton.py`.
 
     python benchmarks/first_call.py                       # task 4 and the slider-crank
     python benchmarks/first_call.py --problems chain10 --runs 2 --batch 10000
+    python benchmarks/first_call.py --against c90dbf8 --runs 8
+
+``--against REV`` runs the package of the working tree and that of revision REV (``git
+archive`` into a temporary directory, put first on PYTHONPATH) in processes that take turns,
+each version with a cache of its own, and prints both versions' medians: on a shared machine
+whose speed drifts between minutes, only such turns can tell a change of a tenth of a second.
 """
 
 from __future__ import annotations
@@ -49,15 +55,55 @@ def _child(key, batch, cache, threads):
     print(json.dumps({"first_s": first, "warm_s": warm}))
 
 
-def measure(key, batch, cache, threads):
+def measure(key, batch, cache, threads, package=None):
+    """The child's result; ``package``: a directory to import jaxmb from (first on
+    PYTHONPATH)."""
     env = dict(os.environ)
     env.pop("JAXMB_NO_CACHE", None)
     if cache is None:
         env["JAXMB_NO_CACHE"] = "1"
+    if package is not None:
+        env["PYTHONPATH"] = os.pathsep.join(
+            [package] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     args = [sys.executable, os.path.abspath(__file__), "--child", key, str(batch), cache or "",
             "" if threads is None else str(threads)]
     done = subprocess.run(args, env=env, check=True, capture_output=True, text=True, cwd=HERE)
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _revision(rev, where):
+    """The package as it was at ``rev``, extracted below ``where``; returns the directory to
+    put on PYTHONPATH."""
+    root = os.path.dirname(HERE)
+    archive = subprocess.run(["git", "archive", rev, "jaxmb"], cwd=root, check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", where], input=archive, check=True)
+    return where
+
+
+def _against(args):
+    """Cold and warm first calls of the working tree and of ``args.against``, taking turns."""
+    import statistics
+
+    with tempfile.TemporaryDirectory() as where:
+        versions = {"new": os.path.dirname(HERE), args.against: _revision(args.against, where)}
+        print(f"the working tree (new) against {args.against}, {args.runs} fresh processes "
+              "each, taking turns")
+        for key in args.problems:
+            with tempfile.TemporaryDirectory() as caches:
+                dirs = {v: os.path.join(caches, str(i)) for i, v in enumerate(versions)}
+                for v, package in versions.items():  # fills each version's cache
+                    measure(key, args.batch, dirs[v], args.threads, package)
+                for setting in ("cold cache", "warm cache"):
+                    extra = {v: [] for v in versions}
+                    for i in range(args.runs):
+                        for v in (list(versions) if i % 2 == 0 else list(versions)[::-1]):
+                            cache = None if setting == "cold cache" else dirs[v]
+                            r = measure(key, args.batch, cache, args.threads, versions[v])
+                            extra[v].append(r["first_s"] - r["warm_s"])
+                    line = "; ".join(f"{v} median {statistics.median(x):.3f} s "
+                                     f"(min {min(x):.3f})" for v, x in extra.items())
+                    print(f"  {key:>13} {setting}, first call minus warm: {line}", flush=True)
 
 
 def main(argv=None):
@@ -68,7 +114,12 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=100_000)
     ap.add_argument("--runs", type=int, default=3, help="fresh processes per setting")
     ap.add_argument("--threads", type=int, default=None, help="solve_batch's threads=")
+    ap.add_argument("--against", default=None,
+                    help="a git revision whose package takes turns with the working tree's")
     args = ap.parse_args(argv)
+    if args.against:
+        _against(args)
+        return
     print(f"B = {args.batch:,}, threads = {args.threads or 'default'}; first call minus the "
           "best warm call, each in a fresh process")
     for key in args.problems:
