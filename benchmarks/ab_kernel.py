@@ -77,19 +77,29 @@ def import_working_tree(where: str):
     return importlib.import_module(WORKING)
 
 
-def kernel(pkg, model, q0s, t, method, constant_t):
-    """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end, and the arrays of its
-    result to compare."""
+def _run_lanes(pkg, model, q0s, t, method):
+    """``pkg``'s kernel as a function of (state, t) that runs a chunk to the end, and the state
+    of the chunk ``q0s``."""
     K = importlib.import_module(pkg.__name__ + ".newton._kernel")
     cons, params = model.constraints, model.params
     solver = pkg.solvers.select(cons, q0s[0], t, params)
     opts = K.Options(max_iter=50, method=method)
     atol, rtol = K.resolve_tolerances(q0s.dtype, 1e-10, 0.0)
-    state = K.init_state(q0s, opts)
+
+    def run(st, t_):
+        return K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol, 0)
+
+    return run, K.init_state(q0s, opts)
+
+
+def kernel(pkg, model, q0s, t, method, constant_t):
+    """A call of ``pkg``'s kernel running the chunk ``q0s`` to the end, and the arrays of its
+    result to compare."""
+    run, state = _run_lanes(pkg, model, q0s, t, method)
     if constant_t:
-        fn = jax.jit(lambda st: K.run_lanes(cons, solver, opts, st, t, params, atol, rtol, 0))
+        fn = jax.jit(lambda st: run(st, t))
         return lambda: fn(state)[:-1]
-    fn = jax.jit(lambda st, t_: K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol, 0))
+    fn = jax.jit(run)
     t_arg = jnp.asarray(t, q0s.dtype)
     return lambda: fn(state, t_arg)[:-1]
 
@@ -98,19 +108,13 @@ def compile_time(pkg, model, q0s, t, method):
     """A function that traces, lowers and compiles ``pkg``'s kernel for the chunk ``q0s`` from
     nothing (JAX's caches cleared, a new jit, the package's compiler options) and returns
     (seconds to trace and lower, seconds to compile)."""
-    K = importlib.import_module(pkg.__name__ + ".newton._kernel")
     C = importlib.import_module(pkg.__name__ + "._compile")
-    cons, params = model.constraints, model.params
-    solver = pkg.solvers.select(cons, q0s[0], t, params)
-    opts = K.Options(max_iter=50, method=method)
-    atol, rtol = K.resolve_tolerances(q0s.dtype, 1e-10, 0.0)
-    state = K.init_state(q0s, opts)
+    run, state = _run_lanes(pkg, model, q0s, t, method)
     t_arg = jnp.asarray(t, q0s.dtype)
 
     def once():
         jax.clear_caches()
-        fn = jax.jit(lambda st, t_: K.run_lanes(cons, solver, opts, st, t_, params, atol, rtol,
-                                                0), compiler_options=C.kernel_options())
+        fn = jax.jit(lambda st, t_: run(st, t_), compiler_options=C.kernel_options())
         start = time.perf_counter()
         lowered = fn.lower(state, t_arg)
         mid = time.perf_counter()
