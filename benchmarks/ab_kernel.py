@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -50,6 +49,7 @@ import numpy as np  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _problems import problems  # noqa: E402
+from _revision import extract_revision  # noqa: E402
 
 PROBLEMS = ("seed_task4", "slider_crank", "chain10", "chain30")
 COPY = "jaxmb_ab"
@@ -58,11 +58,7 @@ WORKING = "jaxmb_wt"
 
 def import_revision(rev: str, where: str):
     """The package as it was at ``rev``, imported under the name jaxmb_ab."""
-    root = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=HERE, check=True,
-                          capture_output=True, text=True).stdout.strip()
-    archive = subprocess.run(["git", "archive", rev, "jaxmb"], cwd=root, check=True,
-                             capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", where], input=archive, check=True)
+    extract_revision(rev, where)
     os.rename(os.path.join(where, "jaxmb"), os.path.join(where, COPY))
     return importlib.import_module(COPY)
 
@@ -169,9 +165,6 @@ def main(argv=None):
         print(f"working tree against {args.against}; {args.rounds} rounds, {what}")
         for key in args.problems:
             prob = problems(jaxmb)[key]
-            if args.compile:
-                _compare_compiles(args, prob, jaxmb, other, key, lanes_per_chunk, DEFAULT_MEMORY)
-                continue
             if args.batch:
                 lanes = args.batch
                 q0s = np.asarray(prob.guesses(lanes, np.random.default_rng(0)))
@@ -184,6 +177,12 @@ def main(argv=None):
                                               prob.model.params)
                 lanes = lanes_per_chunk(solver, 8, DEFAULT_MEMORY)  # solve_batch's chunk size
                 q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
+                if args.compile:
+                    _compare_compiles(prob.name, lanes, args.rounds, {
+                        name: compile_time(pkg, problems(pkg)[key].model, q0s, prob.t,
+                                           args.method)
+                        for name, pkg in (("new", jaxmb), ("old", other))})
+                    continue
                 calls = {name: kernel(pkg, problems(pkg)[key].model, q0s, prob.t,
                                       args.method, args.constant_t)
                          for name, pkg in (("new", jaxmb), ("old", other))}
@@ -205,24 +204,19 @@ def main(argv=None):
                   f"results {'bitwise the same' if same else 'DIFFER'}", flush=True)
 
 
-def _compare_compiles(args, prob, new_pkg, old_pkg, key, lanes_per_chunk, memory):
-    """Medians and minima of both kernels' trace+lower and compile times, taking turns."""
-    solver = new_pkg.solvers.select(prob.model.constraints, jnp.asarray(prob.model.q0), prob.t,
-                                    prob.model.params)
-    lanes = lanes_per_chunk(solver, 8, memory)
-    q0s = jnp.asarray(prob.guesses(lanes, np.random.default_rng(0)))
-    fns = {name: compile_time(pkg, problems(pkg)[key].model, q0s, prob.t, args.method)
-           for name, pkg in (("new", new_pkg), ("old", old_pkg))}
-    times = {name: [] for name in fns}
-    for i in range(args.rounds):
-        for name in (("new", "old") if i % 2 == 0 else ("old", "new")):
-            times[name].append(fns[name]())
+def _compare_compiles(name, lanes, rounds, fns):
+    """Medians and minima of both kernels' trace+lower and compile times (``fns``: new and
+    old, see :func:`compile_time`), taking turns."""
+    times = {side: [] for side in fns}
+    for i in range(rounds):
+        for side in (("new", "old") if i % 2 == 0 else ("old", "new")):
+            times[side].append(fns[side]())
     out = []
-    for name in ("new", "old"):
-        a = np.asarray(times[name])
-        out.append(f"{name} trace+lower {np.median(a[:, 0]):.3f} s (min {a[:, 0].min():.3f}), "
+    for side in ("new", "old"):
+        a = np.asarray(times[side])
+        out.append(f"{side} trace+lower {np.median(a[:, 0]):.3f} s (min {a[:, 0].min():.3f}), "
                    f"compile {np.median(a[:, 1]):.3f} s (min {a[:, 1].min():.3f})")
-    print(f"  {prob.name:>24} ({lanes} lanes): " + "; ".join(out), flush=True)
+    print(f"  {name:>24} ({lanes} lanes): " + "; ".join(out), flush=True)
 
 
 if __name__ == "__main__":

@@ -71,22 +71,15 @@ def measure(key, batch, cache, threads, package=None):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _revision(rev, where):
-    """The package as it was at ``rev``, extracted below ``where``; returns the directory to
-    put on PYTHONPATH."""
-    root = os.path.dirname(HERE)
-    archive = subprocess.run(["git", "archive", rev, "jaxmb"], cwd=root, check=True,
-                             capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", where], input=archive, check=True)
-    return where
-
-
 def _against(args):
     """Cold and warm first calls of the working tree and of ``args.against``, taking turns."""
     import statistics
 
+    from _revision import extract_revision
+
     with tempfile.TemporaryDirectory() as where:
-        versions = {"new": os.path.dirname(HERE), args.against: _revision(args.against, where)}
+        versions = {"new": os.path.dirname(HERE),
+                    args.against: extract_revision(args.against, where)}
         print(f"the working tree (new) against {args.against}, {args.runs} fresh processes "
               "each, taking turns")
         for key in args.problems:

@@ -110,33 +110,32 @@ def kernel_jit(fun=None, *, static_argnames=(), donate_argnames=()):
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        while True:  # each refusal leaves out at least one option
-            options = {} if is_traced(args, kwargs) else kernel_options()
-            key = tuple(sorted(options.items()))
-            jitted = compiled.get(key)
-            if jitted is None:
-                jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
-                                                 donate_argnames=donate_argnames,
-                                                 compiler_options=options)
-            try:
-                return _call_or_inline(jitted, plain, args, kwargs)[0]
-            except Exception as err:  # a refused option fails before anything ran or donated
-                if not options or not _refused(err, options):
-                    raise
+        options = {} if is_traced(args, kwargs) else kernel_options()
+        key = tuple(sorted(options.items()))
+        jitted = compiled.get(key)
+        if jitted is None:
+            jitted = compiled[key] = jax.jit(fun, static_argnames=static_argnames,
+                                             donate_argnames=donate_argnames,
+                                             compiler_options=options)
+        return _call_or_inline(jitted, plain, args, kwargs, options)[0]
 
     call.lower = plain.lower  # the program as jit lowers it (without the compiler options)
     return call
 
 
-def _call_or_inline(jitted, plain, args, kwargs=None):
+def _call_or_inline(jitted, plain, args, kwargs=None, options=None):
     """(jitted(*args, **kwargs), True), or (plain(...), False) when ``jitted`` has compiler
     options and is called while a user's jit is tracing (concrete arguments, so not caught by
-    :func:`is_traced`): a nested jit takes no options, and the plain one inlines."""
+    :func:`is_traced`): a nested jit takes no options, and the plain one inlines. Also
+    (plain(...), False) when the compiler refuses some of ``options``, the options ``jitted``
+    was made with (see :func:`_refused`): the refusal comes before anything ran or was donated,
+    and later calls leave those options out."""
     kwargs = kwargs or {}
     try:
         return jitted(*args, **kwargs), True
-    except ValueError as err:
-        if jitted is plain or "compiler_options" not in str(err):
+    except Exception as err:
+        nested = isinstance(err, ValueError) and "compiler_options" in str(err)
+        if jitted is plain or not (nested or (options and _refused(err, options))):
             raise
         return plain(*args, **kwargs), False
 
@@ -172,17 +171,13 @@ class _Tuned:
     def _call(self, options, args):
         """(fun(*args) compiled with ``options``, whether it ran as that compiled program: not
         when a user's jit is tracing around concrete arguments, where a nested jit inlines)."""
+        options = {k: v for k, v in options.items() if k not in _REFUSED}
         key = tuple(sorted(options.items()))
         jitted = self._compiled.get(key)
         if jitted is None:
             jitted = self._compiled[key] = (
                 jax.jit(self._fun, compiler_options=options) if options else self._plain)
-        try:
-            out, compiled = _call_or_inline(jitted, self._plain, args)
-        except Exception as err:  # re-raised unless an option was refused
-            if not options or not _refused(err, options):
-                raise
-            return self._call({k: v for k, v in options.items() if k not in _REFUSED}, args)
+        out, compiled = _call_or_inline(jitted, self._plain, args, options=options)
         return out, compiled and not is_traced(out)
 
     def __call__(self, *args):
@@ -461,12 +456,8 @@ def stored_kernel(fun=None, *, static_argnames=(), key=None, donate_argnames=())
             return plain(*args, **kwargs)
         # the stored program keeps the result's tree structure; under a user's jit (concrete
         # arguments) a runner with compiler options cannot nest, and the plain kernel inlines
-        try:
-            return _call_or_inline(lambda *_, **__: runner(*leaves), plain, args, kwargs)[0]
-        except Exception as err:  # a refused option: again, without it (another runner)
-            if not options or not _refused(err, options):
-                raise
-            return call(*args, **kwargs)
+        return _call_or_inline(lambda *_, **__: runner(*leaves), plain, args, kwargs,
+                               options)[0]
 
     call.cached_runners = lambda: len(runners)
     call.lower = plain.lower

@@ -169,14 +169,14 @@ def _evaluated(f, solver: StepSolver, opts: Options, joint, q):
 
 @functools.partial(jax.jit, static_argnames=("cons", "solver", "opts"))
 def _joint_evaluated(q, t, params, cons, solver, opts):
-    return _evaluated(_lane_functions(cons, t, params, None, None, q)[0], solver, opts, True, q)
+    return _evaluated(_replayed(cons, t, params)[0], solver, opts, True, q)
 
 
 def _evaluator(cons, solver: StepSolver, opts: Options, f, joint, t, params):
-    """:func:`_evaluated` as a function of the lanes' q. Where C and C_q come from one
-    evaluation, a jit of it: a kernel evaluates at its first lanes and at every trial point,
-    and the jit is traced and lowered once for both (XLA inlines it)."""
-    if opts.method == "lm" or not joint:
+    """:func:`_evaluated` as a function of the lanes' q. With ``joint`` (t traced), a jit of it:
+    a kernel evaluates at its first lanes and at every trial point, and the jit is traced and
+    lowered once for both (XLA inlines it)."""
+    if not joint:
         return lambda q: _evaluated(f, solver, opts, joint, q)
     return lambda q: _joint_evaluated(q, t, params, cons=cons, solver=solver, opts=opts)
 
@@ -305,6 +305,18 @@ def _lane_functions(cons, t, params, atol, rtol, q):
     more than the residual it saves: a call also forms C_q at its last iterate, which the
     lanes finishing there never use (the closed loops' C_q takes about six jvps).
     """
+    f, program = _replayed(cons, t, params)
+
+    def tolerance(scale, q):
+        return _tolerance(atol, rtol, scale, q)
+
+    joint = isinstance(t, jax.core.Tracer) and buffers(program(q.shape[1:], q.dtype))
+    return f, tolerance, joint
+
+
+def _replayed(cons, t, params):
+    """C of one lane at its q's dtype, replayed from the jaxpr of C, and that jaxpr by lane
+    shape and dtype; C's transcendental functions are buffered where t is traced."""
     cache = {}
     witness = t if isinstance(t, jax.core.Tracer) else None
 
@@ -323,11 +335,7 @@ def _lane_functions(cons, t, params, atol, rtol, q):
         r = replay(program(q.shape, q.dtype), [q, *leaves], witness)[0]
         return r.astype(q.dtype)  # the guesses' dtype: float64 params must not promote C
 
-    def tolerance(scale, q):
-        return _tolerance(atol, rtol, scale, q)
-
-    joint = witness is not None and buffers(program(q.shape[1:], q.dtype))
-    return f, tolerance, joint
+    return f, program
 
 
 def _where_lanes(mask, new, old):
