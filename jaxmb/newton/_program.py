@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._jaxpr import bind
+
 __all__ = ["TRANSCENDENTAL", "buffered", "buffers", "flatten", "replay"]
 
 TRANSCENDENTAL = frozenset({
@@ -57,8 +59,7 @@ def _read(env, v):
 
 def _bind(eqn, args):
     with eqn.ctx.manager:
-        out = eqn.primitive.bind(*args, **eqn.primitive.get_bind_params(eqn.params))
-    return list(out) if eqn.primitive.multiple_results else [out]
+        return bind(eqn, args)
 
 
 def _inline(jaxpr, consts, *args):

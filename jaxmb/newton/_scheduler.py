@@ -28,6 +28,7 @@ import numpy as np
 from .. import solvers
 from .._compile import stable_key, stored_kernel
 from ..solvers import StepSolver
+from .._jaxpr import subjaxprs
 from ._kernel import constraints_key, init_state, phases, restart, run_lanes
 from ._lm import UNROLL_MAX_N as LM_UNROLL_MAX_N
 from ._sharding import put_sharded, queue_sharded, segment_sharded
@@ -85,7 +86,7 @@ def _calls_lapack(jaxpr: jcore.Jaxpr) -> bool:
     """Whether a jaxpr, or one nested in it (a cond's branches, a loop's body), holds a
     LAPACK primitive."""
     return (any(eqn.primitive.name in _LAPACK_PRIMITIVES for eqn in jaxpr.eqns)
-            or any(_calls_lapack(sub) for sub in jcore.subjaxprs(jaxpr)))
+            or any(_calls_lapack(sub) for eqn in jaxpr.eqns for sub in subjaxprs(eqn.params)))
 
 
 @functools.lru_cache(maxsize=256)

@@ -29,6 +29,8 @@ import jax
 import jax.extend.core as jcore
 import numpy as np
 
+from .._jaxpr import bind, subjaxprs
+
 __all__ = ["jacobian_pattern"]
 
 _ELEMENTWISE = frozenset("""
@@ -128,13 +130,11 @@ def _moved(eqn, vals, deps, n):
     if any(vals[i] is None for i in selectors):
         return None
     data = [i for i in range(len(deps)) if i not in selectors]
-    params = eqn.primitive.get_bind_params(eqn.params)
-
     def apply(*ds):
         args = list(vals)
         for i, d in zip(data, ds, strict=True):
             args[i] = d
-        return eqn.primitive.bind(*args, **params)
+        return bind(eqn, args)[0]
 
     # each set as 0/1 in its operand's own dtype (a scatter's update computation is typed)
     ds = [np.asarray(deps[i], _float_dtype(eqn.invars[i].aval)) for i in data]
@@ -201,6 +201,10 @@ def _eqn_deps(eqn, vals, deps, n):
     return _everything(deps, outs, n)
 
 
+def _has_subjaxprs(params):
+    return bool(subjaxprs(params))
+
+
 def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
     """(values, dependency sets) of a jaxpr's outputs; a value is None unless it follows from
     constants alone."""
@@ -221,17 +225,16 @@ def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
         vals, deps = zip(*map(read, eqn.invars), strict=True) if eqn.invars else ((), ())
         vals, deps = list(vals), list(deps)
         out_vals = [None] * len(eqn.outvars)
-        if (all(v is not None for v in vals) and not any(jcore.jaxprs_in_params(eqn.params))
+        if (all(v is not None for v in vals) and not _has_subjaxprs(eqn.params)
                 and not eqn.effects):
             # constant folding: only constants go in, so nothing depends on q
-            res = eqn.primitive.bind(*vals, **eqn.primitive.get_bind_params(eqn.params))
-            out_vals = list(res) if eqn.primitive.multiple_results else [res]
+            out_vals = bind(eqn, vals)
             out_deps = [_zeros(v.aval, n) for v in eqn.outvars]
         else:
             out_deps = _eqn_deps(eqn, vals, deps, n)
         for v, val, d in zip(eqn.outvars, out_vals, out_deps, strict=True):
-            if not isinstance(v, jcore.DropVar):
-                env[v] = (val, np.asarray(d, bool).reshape(tuple(v.aval.shape) + (n,)))
+            # an unused output (a dropped variable) is stored too: nothing reads it
+            env[v] = (val, np.asarray(d, bool).reshape(tuple(v.aval.shape) + (n,)))
     outs = [read(v) for v in jaxpr.outvars]
     return [o[0] for o in outs], [o[1] for o in outs]
 
