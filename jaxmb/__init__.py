@@ -8,11 +8,12 @@ Newton-Raphson over batches of initial guesses.
 from . import mechanisms as mechanisms
 from . import models as models
 from . import rotations as rotations
+from ._compile import clear_caches as clear_caches
 from ._compile import enable_compilation_cache as enable_compilation_cache
+from ._status import DynamicsStatus as DynamicsStatus
 from .constraints import Constraints as Constraints
 from .constraints import degrees_of_freedom as degrees_of_freedom
 from .dynamics import Dynamics as Dynamics
-from .dynamics import DynamicsStatus as DynamicsStatus
 from .dynamics import Simulation as Simulation
 from .dynamics import consistent_initial_state as consistent_initial_state
 from .dynamics import forward_accelerations as forward_accelerations
@@ -42,6 +43,7 @@ __all__ = [
     "Solution",
     "Status",
     "accelerations",
+    "clear_caches",
     "consistent_initial_state",
     "default_tolerances",
     "degrees_of_freedom",

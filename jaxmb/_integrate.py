@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._status import DynamicsStatus
+
 __all__ = ["Outcome", "integrate"]
 
 # Dormand-Prince 5(4): nodes, stages, fifth-order weights, error weights (fifth minus fourth
@@ -49,23 +51,24 @@ _P = np.array([
 
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 5.0
 
-# outcome codes of an integration (the public meaning is in jaxmb.dynamics.SimulationStatus)
-RUNNING, SUCCESS, UNDERFLOW, MAX_STEPS, FAILED = -1, 0, 1, 2, 3
+RUNNING = -1  # the loop's own code while it runs (never returned)
+_OK = int(DynamicsStatus.OK)
 
 
 class Outcome(NamedTuple):
     """What :func:`integrate` returns.
 
     ``outputs``: the pytree of ``output(t, y)`` at each requested time, leading axis the
-    times; ``reached``: (N,) bool, the time was reached; ``code``: SUCCESS, UNDERFLOW,
-    MAX_STEPS or FAILED (``f`` or ``project`` said no at an accepted state); ``failure``: the
-    code ``f``/``project`` gave then; ``steps``, ``rejected``: counts.
+    times; ``reached``: (N,) bool, the time was reached; ``status``: a
+    :class:`DynamicsStatus` code, OK when every time was reached, else why the run stopped:
+    STEP_SIZE_UNDERFLOW (or the code ``f`` gave at the rejected stages that drove the step
+    down), MAX_STEPS, or the code ``f``/``project`` gave at an accepted state (NONFINITE where
+    they gave none); ``steps``, ``rejected``: counts.
     """
 
     outputs: Any
     reached: Any
-    code: Any
-    failure: Any
+    status: Any
     steps: Any
     rejected: Any
 
@@ -93,8 +96,9 @@ def _initial_step(f0, y0, t_span, rtol, atol):
 def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
     """Integrate y' = f(t, y) from ``times[0]`` through the increasing ``times``.
 
-    ``f(t, y) -> (dy, code)`` and ``project(t, y) -> (y, code)``: ``code`` 0 when all is
-    well; ``output(t, y)`` gives what is kept at each requested time. ``y0`` is taken as it
+    ``f(t, y) -> (dy, code)`` and ``project(t, y) -> (y, code)``: ``code`` a
+    :class:`DynamicsStatus`, OK (0) when all is well; ``output(t, y)`` gives what is kept at
+    each requested time. ``y0`` is taken as it
     is (project it first: ``y0, code0``), ``code0`` its projection's code. Returns an
     :class:`Outcome`.
     """
@@ -184,22 +188,33 @@ def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
         factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
         h_next = jax.lax.stop_gradient(h * factor)
         took = accept & landed_ok
-        code = jnp.where(accept & ~landed_ok, FAILED, RUNNING)
-        failure = jnp.where(accept & ~landed_ok, jnp.maximum(pcode, fcode),
-                            jnp.where(fine, c.failure, jnp.maximum(codes, c.failure)))
-        code = jnp.where((code == RUNNING) & (h_next <= 10 * eps * jnp.abs(t_new)), UNDERFLOW,
+        # what stopped the run: a state that f or project refused (NONFINITE where they gave
+        # no code), a step below the resolution of t (the code of the stages that failed on
+        # the way down, if any), or max_steps
+        failure = jnp.where(fine, c.failure, jnp.maximum(codes, c.failure))
+        code = jnp.where(accept & ~landed_ok,
+                         _or_nonfinite(jnp.maximum(pcode, fcode)), RUNNING)
+        underflow = jnp.where(failure > _OK, failure, DynamicsStatus.STEP_SIZE_UNDERFLOW)
+        code = jnp.where((code == RUNNING) & (h_next <= 10 * eps * jnp.abs(t_new)), underflow,
                          code)
         steps = c.steps + 1
-        code = jnp.where((code == RUNNING) & (steps >= max_steps) & (i < N), MAX_STEPS, code)
-        code = jnp.where(i >= N, SUCCESS, code)
+        code = jnp.where((code == RUNNING) & (steps >= max_steps) & (i < N),
+                         DynamicsStatus.MAX_STEPS, code)
+        code = jnp.where(i >= N, _OK, code)
         return Carry(jnp.where(took, t_new, c.t),
                      jnp.where(took, y_proj, c.y), jnp.where(took, f_new, c.f), h_next, i, states,
                      code, failure, steps, c.rejected + (~accept).astype(jnp.int32))
 
     init = Carry(t0, y0, f0, h0, jnp.ones((), jnp.int32), states,
-                 jnp.where(start_ok, jnp.where(N > 1, RUNNING, SUCCESS), FAILED),
-                 jnp.maximum(code0, fcode0), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+                 jnp.where(start_ok, jnp.where(N > 1, RUNNING, _OK),
+                           _or_nonfinite(jnp.maximum(code0, fcode0))).astype(jnp.int32),
+                 jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     out = jax.lax.while_loop(lambda c: c.code == RUNNING, step, init)
     reached = jnp.arange(N) < jnp.where(start_ok, out.i, 0)
-    return Outcome(jax.vmap(output)(times, out.states), reached, out.code, out.failure,
-                   out.steps, out.rejected)
+    return Outcome(jax.vmap(output)(times, out.states), reached, out.code, out.steps,
+                   out.rejected)
+
+
+def _or_nonfinite(code):
+    """``code``, or NONFINITE where it says nothing went wrong (OK)."""
+    return jnp.where(code > _OK, code, DynamicsStatus.NONFINITE).astype(jnp.int32)

@@ -13,12 +13,18 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["batch_of_coordinates", "coordinates", "float_array", "is_traced", "like",
-           "max_iterations", "nonnegative", "positive_int", "time_scalar"]
+           "max_iterations", "nonnegative", "positive_int", "staging", "time_scalar"]
 
 
 def is_traced(*trees) -> bool:
     """Whether any leaf of the pytrees is a JAX tracer (we are under a transformation)."""
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
+
+
+def staging() -> bool:
+    """Whether a ``jax.jit`` is tracing the caller, whatever its arguments: a value made here
+    is then a tracer of that trace. About 50 us a call; for entry points that run host code."""
+    return isinstance(jax.lax.full((), 0, np.int32), jax.core.Tracer)
 
 
 def float_array(x, name="q"):

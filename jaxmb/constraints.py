@@ -122,7 +122,7 @@ class Constraints:
     Every method is a pure function of its array arguments and works under ``jax.jit``,
     ``jax.vmap`` (over ``q``, ``q_dot``, ``q_ddot``, ``t`` and ``params``) and ``jax.grad``.
     Methods take one configuration; batch with ``jax.vmap``, or with :meth:`batched`, which
-    compiles a term over a batch itself and picks XLA options by timing them.
+    compiles a term over a batch itself.
 
     Terms (n coordinates, m constraints):
 
@@ -431,26 +431,21 @@ class Constraints:
     # -- many states at once ------------------------------------------------------------------
 
     def batched(self, term: str = "acceleration_rhs", *, batch_axis: int = 0) -> BatchedTerm:
-        """One term evaluated at a batch of states, compiled and tuned by jaxmb.
+        """One term evaluated at a batch of states, in one compiled call.
 
         ``cons.batched("acceleration_rhs")(qs, q_dots, ts, params)`` is
-        ``jax.vmap(cons.acceleration_rhs)`` over the leading axis of ``qs`` (B, n), of
-        ``q_dots`` (B, n) and of ``ts`` (a scalar is shared by all states); ``params`` are
+        ``jax.jit(jax.vmap(cons.acceleration_rhs))`` over the leading axis of ``qs`` (B, n),
+        of ``q_dots`` (B, n) and of ``ts`` (a scalar is shared by all states); ``params`` are
         shared. It returns the term for every state, with the batch as the leading axis.
 
         ``batch_axis=-1`` takes states as columns instead: ``qs`` of shape (n, B), and the
         batch as the last axis of the result ((m, B), or (m, n, B) for C_q). Which layout is
-        faster depends on the function: the 30-coordinate chain's gamma runs about twice as
-        fast on columns, the slider-crank's a little faster on rows. Pick the layout your
-        data is in; a transpose to the other costs a pass over the batch.
+        faster depends on the function (``benchmarks/derivatives.py`` times both); pick the
+        layout your data is in, since a transpose to the other costs a pass over the batch.
 
-        Called with concrete arrays, it compiles the batched term itself and, at the first call
-        with each shape and dtype, times XLA's default and its older loop emitters on that
-        batch and keeps the faster (:func:`jaxmb._compile.tuned_jit`). For gamma of a
-        slider-crank the older emitters are about 3 times faster than what ``jax.jit`` of the
-        same ``vmap`` compiles to; for other functions they can be a little slower, hence the
-        timing. Under a transformation (inside a user's ``jit``, ``vmap`` or ``grad``: any
-        traced argument) it is the plain ``vmap``, and differentiable like it.
+        Equal constraints (the same function) share the compiled program. Under a
+        transformation (inside a user's ``jit``, ``vmap`` or ``grad``) it inlines into the
+        caller and is differentiable like the plain ``vmap``.
 
         ``term`` names any of the methods in the class docstring's table (``"C"`` for C
         itself). The callable takes the method's own arguments and keywords.
@@ -458,7 +453,7 @@ class Constraints:
         if batch_axis not in (0, 1, -1):
             raise ValueError(f"batched: batch_axis must be 0 (states as rows, (B, n)) or -1 "
                              f"(states as columns, (n, B)), got {batch_axis!r}")
-        return _batched_term(self, self.name, term, 0 if batch_axis == 0 else -1)
+        return BatchedTerm(self, term, 0 if batch_axis == 0 else -1)
 
 
 # per-state vectors each term takes after q
@@ -477,29 +472,10 @@ class BatchedTerm:
         self._method = cons.__call__ if term == "C" else getattr(cons, term)
         self._signature = inspect.signature(self._method)
         self._vectors = _BATCH_TERMS[term]
-        in_axes = (batch_axis,) * (1 + self._vectors) + (0, None)
-        self._kernel = _compile.tuned_jit(jax.vmap(self._method, in_axes=in_axes,
-                                                   out_axes=batch_axis))
 
     def __repr__(self):
         layout = "" if self.batch_axis == 0 else ", batch_axis=-1"
         return f"BatchedTerm({self.constraints.name}, {self.term!r}{layout})"
-
-    @property
-    def choices(self):
-        """The compiler variant chosen for each argument signature seen so far."""
-        return dict(self._kernel.choices)
-
-    @property
-    def timings(self):
-        """Seconds of one call of each variant, per argument signature (the tuning runs)."""
-        return dict(self._kernel.timings)
-
-    @property
-    def variants(self):
-        """Names of the compiler variants timed on this jaxlib (only "default" where jaxmb
-        does not tune: see :mod:`jaxmb._compile`)."""
-        return tuple(self._kernel.variants())
 
     def __call__(self, q, *args, **kwargs):
         try:
@@ -531,7 +507,8 @@ class BatchedTerm:
         elif t.shape != (B,):
             raise ValueError(f"batched {self.term}: t must be a scalar or have shape "
                              f"({B},), one time per state, got shape {t.shape}")
-        return self._kernel(q, *vectors, t, params)
+        return _batched_kernel(self.constraints, self.term, self.batch_axis, q, *vectors, t,
+                               params)
 
 
 def _batch_array(x, name, dtype=None):
@@ -542,11 +519,13 @@ def _batch_array(x, name, dtype=None):
     return x if dtype is None or x.dtype == dtype else x.astype(dtype)
 
 
-@functools.lru_cache(maxsize=256)
-def _batched_term(cons: Constraints, name: str, term: str, batch_axis: int) -> BatchedTerm:
-    # equal Constraints (the same fn, and the same name for messages) share one BatchedTerm,
-    # so its compiles and choices
-    return BatchedTerm(cons, term, batch_axis)
+@_compile.kernel(static_argnames=("cons", "term", "batch_axis"))
+def _batched_kernel(cons, term, batch_axis, q, *args):
+    """``term`` of ``cons`` under ``jax.vmap`` over the states of ``q`` and of the per-state
+    vectors and times in ``args`` (the last of which, params, is shared)."""
+    method = cons.__call__ if term == "C" else getattr(cons, term)
+    in_axes = (batch_axis,) * (1 + _BATCH_TERMS[term]) + (0, None)
+    return jax.vmap(method, in_axes=in_axes, out_axes=batch_axis)(q, *args)
 
 
 def _count(lo, hi):
@@ -577,7 +556,7 @@ class DegreesOfFreedom(NamedTuple):
     """m - rank: equations that repeat information of the others."""
 
 
-@_compile.kernel_jit(static_argnames=("cons",))
+@_compile.kernel(static_argnames=("cons",))
 def _jacobian_and_singular_values(cons, q, t, params):
     J = cons.C_q(q, t, params)
     if not J.size:

@@ -19,7 +19,6 @@ adaptive Runge-Kutta pair, projecting onto the constraints after every step.
 
 from __future__ import annotations
 
-import enum
 import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -28,9 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import solvers
-from ._compile import abstract_key, jaxpr_key, kernel_jit, stable_key, stored_kernel
-from ._integrate import FAILED, MAX_STEPS, UNDERFLOW, integrate
+from . import _speed, solvers
+from ._compile import kernel
+from ._integrate import integrate
+from ._status import DynamicsStatus
 from ._validation import (
     batch_of_coordinates,
     coordinates,
@@ -42,63 +42,12 @@ from ._validation import (
 )
 from .constraints import _arity as constraints_arity
 from .constraints import _rank, as_constraints
-from .newton._kernel import constraints_key
+from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
 
 __all__ = ["Dynamics", "DynamicsStatus", "Simulation", "consistent_initial_state",
            "forward_accelerations", "inverse_dynamics", "simulate", "simulate_batch"]
-
-
-class DynamicsStatus(enum.IntEnum):
-    """Outcome of a dynamics computation. ``DynamicsStatus(code).message`` says what to do."""
-
-    OK = 0
-    REDUNDANT = 1
-    SINGULAR = 2
-    NONFINITE = 3
-    INCONSISTENT = 4
-    NOT_ASSEMBLED = 5
-    STEP_SIZE_UNDERFLOW = 6
-    MAX_STEPS = 7
-    PROJECTION_FAILED = 8
-
-    @property
-    def message(self) -> str:
-        return _MESSAGES[self]
-
-
-_MESSAGES = {
-    DynamicsStatus.OK: "ok.",
-    DynamicsStatus.REDUNDANT: (
-        "C_q has dependent rows (redundant constraints): the accelerations are determined, "
-        "but the multipliers are not; lam is the one of minimum norm."),
-    DynamicsStatus.SINGULAR: (
-        "the saddle system [M C_q^T; C_q 0] is singular: M is singular on the tangent space "
-        "of the constraints (a coordinate without mass or inertia that no constraint fixes), "
-        "or the constraints are inconsistent there, or M is not positive semidefinite as a "
-        "mass matrix must be; for redundant constraints pass redundant=True."),
-    DynamicsStatus.NONFINITE: (
-        "a NaN or inf in the state, M, the forces or C: check q0, q_dot0 and params (a NaN "
-        "parameter, a force that blows up)."),
-    DynamicsStatus.INCONSISTENT: (
-        "these accelerations are not what any multipliers give: a coordinate the constraints "
-        "leave free would need a force (drive it, or pass the accelerations forward_"
-        "accelerations gives)."),
-    DynamicsStatus.NOT_ASSEMBLED: (
-        "the position solve for C = 0 did not converge from q0 (see jaxmb.solve): give a "
-        "guess nearer to an assembled configuration."),
-    DynamicsStatus.STEP_SIZE_UNDERFLOW: (
-        "the step size fell below the resolution of t: the motion became singular or "
-        "stiff there (a lock, an impact-like force); see the status of the last time "
-        "reached, or loosen rtol."),
-    DynamicsStatus.MAX_STEPS: (
-        "max_steps steps were not enough to reach the last time: raise max_steps, loosen "
-        "rtol, or split the run."),
-    DynamicsStatus.PROJECTION_FAILED: (
-        "projecting the state back onto C = 0 did not converge: the mechanism is near a "
-        "singular configuration, or the step left the constraints too far (tighten rtol)."),
-}
 
 
 def _arity(fn, what, counts):
@@ -275,7 +224,7 @@ def forward_accelerations(dyn: Dynamics, q, q_dot, t=0.0, params=None, *,
     return out if return_status else out[:2]
 
 
-@kernel_jit(static_argnames=("dyn",))
+@kernel(static_argnames=("dyn",))
 def _forward_jit(dyn, q, q_dot, t, params):
     q_ddot, lam, status = _saddle(dyn, q, q_dot, t, params, redundant=False)
     # a singular system: try the minimum-norm solution (redundant constraints)
@@ -311,7 +260,7 @@ def inverse_dynamics(dyn: Dynamics, q, q_dot, q_ddot, t=0.0, params=None, *,
     return (lam, status) if return_status else lam
 
 
-@kernel_jit(static_argnames=("dyn",))
+@kernel(static_argnames=("dyn",))
 def _inverse_jit(dyn, q, q_dot, q_ddot, t, params):
     cons = dyn.constraints
     J = cons.C_q(q, t, params)
@@ -350,7 +299,7 @@ def consistent_initial_state(dyn: Dynamics, q0, q_dot0, t=0.0, params=None, *,
     return out if return_status else out[:2]
 
 
-@kernel_jit(static_argnames=("cons",))
+@kernel(static_argnames=("cons",))
 def _consistent_velocity_jit(cons, q0, q, converged, q_dot0, t, params):
     q = jnp.where(converged, q, q0)
     q_dot = _velocity_projection(cons, q, q_dot0, t, params)
@@ -449,8 +398,42 @@ _PROJECTION_PASSES = 3  # after a step the state is within the step's tolerance 
 _INITIAL_PASSES = 20
 
 
-def _run(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps):
+def _project_positions(cons, q, t, params, passes, redundant, buffered):
+    """q moved onto C(q, t) = 0 by at most ``passes`` Newton steps of least norm: the kernel's
+    Newton passes (:func:`jaxmb.newton._kernel.run_lanes`) with minimum-norm steps through the
+    normal equations, or the SVD for redundant constraints; q is returned as far as they got
+    (the caller checks C there). Its derivative is that of the projection onto the
+    constraints, taken at the result (:func:`_projected`)."""
+    solver = solvers.select(cons, q, t, params, "lstsq" if redundant else "normal")
+    opts = Options(max_iter=passes, method="newton", buffered=buffered)
+    atol, rtol = resolve_tolerances(q.dtype, None, None)
+    q_, t_, p_ = jax.lax.stop_gradient((q, t, params))
+    st = run_lanes(cons, solver, opts, init_state(q_[None], opts), t_, p_, atol, rtol,
+                   jnp.zeros((), jnp.int32))
+    return _projected(cons, redundant, st.q[0], q, t, params)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _projected(cons, redundant, q_star, q, t, params):
+    """``q_star``, the projection of ``q`` onto C(., t, params) = 0, carrying the projection's
+    tangent: dq* = dq - C_q^+ (C_q dq + C_t dt + C_p dp), with C_q at q*."""
+    return q_star
+
+
+@_projected.defjvp
+def _projected_jvp(cons, redundant, primals, tangents):
+    q_star, q, t, params = primals
+    _, dq, dt, dp = tangents
+    q_star = jax.lax.stop_gradient(q_star)
+    J = cons.C_q(q_star, t, params).astype(q.dtype)
+    moved = jax.jvp(lambda q_, t_, p_: cons._call(q_, t_, p_), (q_star, t, params),
+                    (dq, dt, dp))[1].astype(q.dtype)
+    return q_star, dq - _min_norm_correction(J, moved, redundant)
+
+
+def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
     """One trajectory (traceable): the integration of the saddle-point accelerations."""
+    redundant, buffered = mode
     cons = dyn.constraints
     n = q0.shape[0]
     eps = jnp.finfo(q0.dtype).eps
@@ -469,19 +452,15 @@ def _run(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps):
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
             return y, jnp.zeros((), jnp.int32)
-
-        def newton(_, q_):
-            return q_ - _min_norm_correction(cons.C_q(q_, t, params).astype(q_.dtype),
-                                             cons(q_, t, params).astype(q_.dtype), redundant)
-
-        q = jax.lax.fori_loop(0, passes, newton, q)
+        q = _project_positions(cons, q, t, params, passes, redundant, buffered)
         q_dot = _velocity_projection(cons, q, q_dot, t, params, redundant)
         y = jnp.concatenate([q, q_dot])
         scale = 1.0 + jnp.max(jnp.abs(q))
         c = cons(q, t, params).astype(q.dtype)
-        code = jnp.where(jnp.all(jnp.isfinite(y)),
-                         jnp.where(jnp.max(jnp.abs(c)) <= 1e3 * eps * scale, 0,
-                                   DynamicsStatus.PROJECTION_FAILED), DynamicsStatus.NONFINITE)
+        finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(c))
+        code = jnp.where(finite, jnp.where(jnp.max(jnp.abs(c)) <= 1e3 * eps * scale, 0,
+                                           DynamicsStatus.PROJECTION_FAILED),
+                         DynamicsStatus.NONFINITE)
         return y, code.astype(jnp.int32)
 
     def output(t, y):
@@ -496,12 +475,7 @@ def _run(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps):
     y0, code0 = project(times[0], jnp.concatenate([q0, q_dot0]), _INITIAL_PASSES)
     out = integrate(f, project, output, y0, code0, times, rtol, atol, max_steps)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
-    failure = jnp.select(
-        [out.code == UNDERFLOW, out.code == MAX_STEPS, out.code == FAILED],
-        [jnp.where(out.failure > 0, out.failure, DynamicsStatus.STEP_SIZE_UNDERFLOW),
-         DynamicsStatus.MAX_STEPS, jnp.where(out.failure > 0, out.failure,
-                                             DynamicsStatus.NONFINITE)],
-        DynamicsStatus.OK).astype(jnp.int32)
+    failure = out.status
     reached = out.reached
     nan = jnp.asarray(jnp.nan, q0.dtype)
 
@@ -513,7 +487,7 @@ def _run(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps):
                       out.steps - out.rejected, out.rejected)
 
 
-def _differentiable(dyn, redundant, rtol, atol, max_steps):
+def _differentiable(dyn, mode, rtol, atol, max_steps):
     """_run as a function of (q0, q_dot0, times, params) whose reverse-mode derivative with
     respect to q0, q_dot0 and the float leaves of params comes from forward-mode
     sensitivities (a while loop can only be differentiated forward)."""
@@ -532,7 +506,7 @@ def _differentiable(dyn, redundant, rtol, atol, max_steps):
         # everything the trajectory depends on is an argument of core (a custom_vjp must not
         # close over traced values); only q0, q_dot0 and the float params get cotangents
         def primal(q0_, q_dot0_, values, times_, rtol_, atol_, steps_):
-            return _run(dyn, redundant, q0_, q_dot0_, times_, rebuild(values), rtol_, atol_,
+            return _run(dyn, mode, q0_, q_dot0_, times_, rebuild(values), rtol_, atol_,
                         steps_)
 
         @jax.custom_vjp
@@ -571,37 +545,20 @@ def _float_fields(sim: Simulation):
     return (sim.q, sim.q_dot, sim.q_ddot, sim.lam, sim.drift, sim.drift_velocity)
 
 
-def _dynamics_key(static, dynamic):
-    """The stored-kernel name part of a simulation kernel (see jaxmb._compile.stored_kernel):
-    the jaxprs of C, M and Q at one trajectory's shapes, and the other static options."""
-    dyn = static["dyn"]
-    batch = "q0s" in dynamic
-    q0 = dynamic["q0s"] if batch else dynamic["q0"]
-    lane = jax.ShapeDtypeStruct(q0.shape[1:] if batch else q0.shape, q0.dtype)
-    params = dynamic["params"]
-    if batch and static.get("params_axis") == 0:  # one trajectory's params
-        params = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], jnp.result_type(x)), params)
-    t = jax.ShapeDtypeStruct((), dynamic["times"].dtype)
-    others = {k: v for k, v in static.items() if k != "dyn"}
-    return _models_key(dyn, *abstract_key((lane, t, params))) + "\n" + stable_key(others)
+class _Mode(NamedTuple):
+    """The static options of a simulation kernel."""
+
+    redundant: bool  # the saddle system by the pseudo-inverse (minimum-norm lam)
+    buffered: bool  # the speed device "buffering" in the projections' Newton passes
 
 
-@functools.lru_cache(maxsize=256)
-def _models_key(dyn, tree, avals):
-    """C, M and Q of ``dyn`` named at these shapes: each traced once per process."""
-    lane, t, params = jax.tree_util.tree_unflatten(
-        tree, [jax.ShapeDtypeStruct(shape, dtype, weak_type=weak)
-               for shape, dtype, weak in avals])
-    mass = jax.make_jaxpr(lambda q, p: dyn.M(q, p))(lane, params)
-    forces = jax.make_jaxpr(lambda q, v, t_, p: dyn.Q(q, v, t_, p))(lane, lane, t, params)
-    return "\n".join([constraints_key(dyn.constraints, lane, t, params), jaxpr_key(mass),
-                      jaxpr_key(forces)])
+def _mode(redundant) -> _Mode:
+    return _Mode(bool(redundant), _speed.enabled("buffering"))
 
 
-@stored_kernel(static_argnames=("dyn", "redundant"), key=_dynamics_key)
-def _simulate_jit(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps):
-    run = _differentiable(dyn, redundant, jnp.asarray(rtol, q0.dtype),
+@kernel(static_argnames=("dyn", "mode"))
+def _simulate_jit(dyn, mode, q0, q_dot0, times, params, rtol, atol, max_steps):
+    run = _differentiable(dyn, mode, jnp.asarray(rtol, q0.dtype),
                           jnp.asarray(atol, q0.dtype), max_steps)
     return run(q0, q_dot0, times, params)
 
@@ -657,16 +614,16 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-
     """
     dyn, q0, q_dot0, times, max_steps = _check(dyn, q0, q_dot0, times, rtol, atol, max_steps)
     redundant = _is_redundant(dyn, q0, times[0], params, redundant)
-    return _simulate_jit(dyn, redundant, q0, q_dot0, times, params, rtol, atol, max_steps)
+    return _simulate_jit(dyn, _mode(redundant), q0, q_dot0, times, params, rtol, atol,
+                         max_steps)
 
 
-@stored_kernel(static_argnames=("dyn", "redundant", "params_axis", "sequential"),
-               key=_dynamics_key)
-def _batch_jit(dyn, redundant, q0s, q_dot0s, times, params, rtol, atol, max_steps,
+@kernel(static_argnames=("dyn", "mode", "params_axis", "sequential"))
+def _batch_jit(dyn, mode, q0s, q_dot0s, times, params, rtol, atol, max_steps,
                params_axis, sequential=False):
     rtol = jnp.asarray(rtol, q0s.dtype)
     atol = jnp.asarray(atol, q0s.dtype)
-    run = _differentiable(dyn, redundant, rtol, atol, max_steps)
+    run = _differentiable(dyn, mode, rtol, atol, max_steps)
 
     def one(q0, q_dot0, p):
         return run(q0, q_dot0, times, p)
@@ -712,22 +669,22 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
                                        rtol, atol, max_steps)
     params_axis = batch_params_axis(params, B, batch_params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params) if batch_params and B else params
-    redundant = _is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False
+    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False)
     args = (rtol, atol, max_steps, params_axis)
     if mesh is None or B == 0:
-        return _batch_jit(dyn, redundant, q0s, q_dot0s, times, params, *args)
+        return _batch_jit(dyn, mode, q0s, q_dot0s, times, params, *args)
     D = mesh.devices.size
 
     def padded(x):
         return pad_lanes(x, D)
 
     pp = jax.tree_util.tree_map(padded, params) if batch_params else params
-    res = _sharded_jit(dyn, redundant, mesh, padded(q0s), padded(q_dot0s), times, pp, *args)
+    res = _sharded_jit(dyn, mode, mesh, padded(q0s), padded(q_dot0s), times, pp, *args)
     return jax.tree_util.tree_map(lambda a: a[:B], res) if B % D else res
 
 
-@kernel_jit(static_argnames=("dyn", "redundant", "mesh", "params_axis"))
-def _sharded_jit(dyn, redundant, mesh, q0s, q_dot0s, times, params, rtol, atol, max_steps,
+@kernel(static_argnames=("dyn", "mode", "mesh", "params_axis"))
+def _sharded_jit(dyn, mode, mesh, q0s, q_dot0s, times, params, rtol, atol, max_steps,
                  params_axis):
     from jax.sharding import PartitionSpec as P
 
@@ -735,7 +692,7 @@ def _sharded_jit(dyn, redundant, mesh, q0s, q_dot0s, times, params, rtol, atol, 
     sequential = mesh.devices.flat[0].platform == "cpu"
 
     def local(q0s_, q_dot0s_, params_):
-        return _batch_jit(dyn, redundant, q0s_, q_dot0s_, times, params_, rtol, atol,
+        return _batch_jit(dyn, mode, q0s_, q_dot0s_, times, params_, rtol, atol,
                           max_steps, params_axis, sequential)
 
     p_spec = lead if params_axis == 0 else P()

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import solvers
-from ._compile import kernel_jit, stable_key, stored_kernel
+from ._compile import kernel
 from ._validation import (
     batch_of_coordinates,
     coordinates,
@@ -37,7 +37,7 @@ from ._validation import (
 )
 from .constraints import as_constraints
 from .newton._implicit import implicit
-from .newton._kernel import constraints_key, resolve_tolerances, run_phases
+from .newton._kernel import resolve_tolerances, run_phases
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import options
 from .newton._types import Status
@@ -80,13 +80,13 @@ def default_singular_tol(dtype) -> float:
 # velocities and accelerations at one configuration
 
 
-@kernel_jit(static_argnames=("cons",))
+@kernel(static_argnames=("cons",))
 def _velocities_jit(cons, q, t, params):
     J = cons.C_q(q, t, params)
     return _factor(J)(cons.velocity_rhs(q, t, params))
 
 
-@kernel_jit(static_argnames=("cons",))
+@kernel(static_argnames=("cons",))
 def _accelerations_jit(cons, q, q_dot, t, params):
     J = cons.C_q(q, t, params)
     return _factor(J)(cons.acceleration_rhs(q, q_dot, t, params))
@@ -330,15 +330,7 @@ def _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol):
                              locked, lock_index, lock_time)
 
 
-def _analysis_key(static, dynamic):
-    q0, times = dynamic["q0"], dynamic["times"]
-    lane = jax.ShapeDtypeStruct(q0.shape, q0.dtype)
-    t = jax.ShapeDtypeStruct((), times.dtype)
-    return "\n".join([constraints_key(static["cons"], lane, t, dynamic["params"]),
-                      stable_key(static["opts"]), stable_key(static["predictor"])])
-
-
-@stored_kernel(static_argnames=("cons", "opts", "predictor"), key=_analysis_key)
+@kernel(static_argnames=("cons", "opts", "predictor"))
 def _analysis_jit(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol):
     atol, rtol = resolve_tolerances(q0.dtype, atol, rtol)
     singular_tol = jnp.asarray(singular_tol, q0.dtype)
@@ -443,14 +435,14 @@ def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predi
 _BATCH_STATIC = ("cons", "params_axis", "opts", "predictor")
 
 
-@kernel_jit(static_argnames=_BATCH_STATIC)
+@kernel(static_argnames=_BATCH_STATIC)
 def _analysis_batch_jit(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,
                         singular_tol):
     return _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,
                          singular_tol)
 
 
-@kernel_jit(static_argnames=_BATCH_STATIC + ("mesh",))
+@kernel(static_argnames=_BATCH_STATIC + ("mesh",))
 def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rtol, opts,
                           predictor, singular_tol):
     from jax.sharding import PartitionSpec as P

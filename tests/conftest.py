@@ -1,19 +1,41 @@
-"""Test setup: float64 everywhere, so references can be checked to 1e-12.
+"""Test setup: float64 everywhere, so references can be checked to 1e-12, and one persistent
+compilation cache for the whole run.
 
-The library itself never touches this flag; tests that check float32 behaviour pass
-float32 arrays explicitly.
+The library itself never touches the float64 flag; tests that check float32 behaviour pass
+float32 arrays explicitly. The compilation cache (JAX's own, in a directory of this run) is
+shared by the test processes and by the commands and scripts they start, so a program that
+one of them compiled is loaded by the others instead of compiled again. A test that checks
+the cache itself points ``JAXMB_CACHE_DIR`` somewhere else.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 import jax
 import numpy as np
 import pytest
 
+import jaxmb
+
 jax.config.update("jax_enable_x64", True)
-# the command line keeps compiled programs on disk by default; the tests that call it in this
-# process must not turn that on for the whole test run (tests/test_cli_simulate.py checks it)
-os.environ["JAXMB_NO_CACHE"] = "1"
+
+
+def _shared_cache_directory() -> str:
+    """A directory shared by every process of this test run (the xdist workers inherit the
+    controller's environment), made once."""
+    directory = os.environ.get("JAXMB_TEST_CACHE_DIR")
+    if not directory:
+        directory = tempfile.mkdtemp(prefix="jaxmb-test-cache-")
+        os.environ["JAXMB_TEST_CACHE_DIR"] = directory
+        atexit.register(shutil.rmtree, directory, True)
+    return directory
+
+
+os.environ["JAXMB_CACHE_DIR"] = _shared_cache_directory()
+os.environ.pop("JAXMB_NO_CACHE", None)
+jaxmb.enable_compilation_cache(os.environ["JAXMB_CACHE_DIR"])
 
 
 @pytest.fixture

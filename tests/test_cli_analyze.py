@@ -205,16 +205,18 @@ def test_animation_of_a_mechanism_that_locks(tmp_path, capsys):
 
 
 def test_ready_models_that_animate_have_their_mechanism():
-    from jaxmb import _cli_analyze
-
-    for name in _cli_analyze.READY_NAMES:
-        model, _ = _cli_analyze.load_model(name)
-        assert (model.mechanism is not None) == (name in _cli_analyze.ANIMATED_NAMES), name
-        if model.mechanism is not None:
-            assert model.mechanism.coordinate_names == tuple(model.coordinate_names)
-            np.testing.assert_allclose(model.mechanism(model.q0, 0.0, model.params),
-                                       model.constraints(model.q0, 0.0, model.params),
-                                       atol=1e-14)
+    """The models behind the command's ready names (docs/cli.md): the ones it animates are
+    built from jaxmb.mechanisms, with the same coordinates and equations."""
+    built = [models.slider_crank_built(), models.four_bar_built(),
+             models.spatial_slider_crank()]
+    plain = [models.slider_crank(), models.four_bar(), models.four_bar(mode="crossed"),
+             models.closed_chain(), models.seed_task4()]
+    for model in plain:
+        assert model.mechanism is None
+    for model in built:
+        assert model.mechanism.coordinate_names == tuple(model.coordinate_names)
+        np.testing.assert_allclose(model.mechanism(model.q0, 0.0, model.params),
+                                   model.constraints(model.q0, 0.0, model.params), atol=1e-14)
 
 
 def test_missing_matplotlib_gives_a_clear_message(tmp_path, capsys, monkeypatch):

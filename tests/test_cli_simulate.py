@@ -14,8 +14,7 @@ import pytest
 from PIL import Image
 from scipy.special import ellipk
 
-from jaxmb import _cli_simulate, cli, models
-from jaxmb.models import _andrews
+from jaxmb import cli, models
 
 G, L = 9.81, 1.0
 # the default pendulum is released at rest from the horizontal (amplitude pi/2): its period is
@@ -23,6 +22,11 @@ G, L = 9.81, 1.0
 # other horizontal, (x, y) = (-L, 0)
 HALF_PERIOD = float(2 * np.sqrt(L / G) * ellipk(np.sin(np.pi / 4) ** 2))
 PENDULUM_STEPS = "20"  # all pendulum runs use 21 samples, so they share one compilation
+# the ready models of `jaxmb simulate` (docs/cli.md), and those it can animate
+READY = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
+         "heavy-top", "andrews-squeezer")
+ANIMATED = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
+            "heavy-top")
 
 
 def read_csv(path):
@@ -94,16 +98,17 @@ def test_andrews_squeezer_against_the_reference(tmp_path, capsys):
     assert "0 .. 0.03 s (default)" in text and "11 of 11 times reached" in text
     assert "42 in all" in text  # the long parameter list is cut short
     header, table = read_csv(out)
-    names = _andrews.COORDINATES
+    names = models.andrews_squeezer(driven=False).coordinate_names
+    t_ref, q_ref, v_ref = models.andrews_squeezer_reference()
     assert header[1:4] == ["beta", "beta_dot", "beta_ddot"]
     assert header[-7:] == [f"lam_{k}" for k in range(6)] + ["drift"]
-    assert table[-1, 0] == _andrews.REFERENCE_T
+    assert table[-1, 0] == t_ref
     q = table[-1, [header.index(n) for n in names]]
     q_dot = table[-1, [header.index(n + "_dot") for n in names]]
     # the test set's reference (PSIDE at 1e-14); the defaults rtol 1e-8, atol 1e-10 reach it
     # to 1.5e-9 in the positions and 2e-7 in the velocities (which reach 1400 rad/s)
-    np.testing.assert_allclose(q, _andrews.REFERENCE_Q, rtol=1e-7)
-    np.testing.assert_allclose(q_dot, _andrews.REFERENCE_Q_DOT, rtol=1e-5)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-7)
+    np.testing.assert_allclose(q_dot, v_ref, rtol=1e-5)
 
 
 def test_heavy_top_precesses_steadily_and_animates_in_3d(tmp_path, capsys):
@@ -128,12 +133,19 @@ def test_heavy_top_precesses_steadily_and_animates_in_3d(tmp_path, capsys):
         assert im.n_frames == 13
 
 
-def test_ready_models_and_their_mechanisms():
-    for name in _cli_simulate.READY_NAMES_DYNAMIC:
-        model, label = _cli_simulate.load_dynamic_model(name)
-        assert label == name and model.dynamics is not None and model.q_dot0 is not None
-        assert (model.mechanism is not None) == (name in _cli_simulate.ANIMATED_NAMES), name
-    free = _cli_simulate.load_dynamic_model("slider_crank_dynamics")[0]
+def test_ready_models_with_mass_and_their_mechanisms():
+    """The models behind the command's ready names: each with dynamics and an initial
+    velocity, a mechanism for those it animates."""
+    ready = {"pendulum": models.pendulum(), "double-pendulum": models.double_pendulum(),
+             "slider-crank-dynamics": models.slider_crank_dynamics(driven=False),
+             "slider-crank-driven": models.slider_crank_dynamics(driven=True),
+             "heavy-top": models.heavy_top(),
+             "andrews-squeezer": models.andrews_squeezer(driven=False)}
+    assert set(ready) == set(READY)
+    for name, model in ready.items():
+        assert model.dynamics is not None and model.q_dot0 is not None, name
+        assert (model.mechanism is not None) == (name in ANIMATED), name
+    free = ready["slider-crank-dynamics"]
     assert free.params["torque"] == 0 and free.q_dot0[2] == pytest.approx(2.0)  # turning
     assert free.constraints(free.q0, 0.0, free.params).shape == (8,)  # no driver
 
@@ -162,9 +174,14 @@ def test_user_models_from_a_file(tmp_path, capsys):
     src.write_text(NO_MASS)
     assert cli.main(["simulate", f"{src}:link"]) == 2
     assert "mine.py:link has no dynamics" in capsys.readouterr().err
-    model, label = _cli_simulate.load_dynamic_model(f"{src}:swing")
-    assert label == "mine.py:swing" and model.mechanism is not None
-    np.testing.assert_array_equal(model.q_dot0, np.zeros(3))
+    out = tmp_path / "swing.csv"
+    assert cli.main(["simulate", f"{src}:swing", "--steps", "4", "--t-end", "0.5", "--csv",
+                     str(out), "--animate", str(tmp_path / "swing.gif")]) == 0
+    assert "mine.py:swing" in capsys.readouterr().out
+    header, table = read_csv(out)
+    for name in ("x_link_dot", "y_link_dot", "theta_link_dot"):  # q_dot0 = 0
+        assert table[0, header.index(name)] == 0.0
+    assert (tmp_path / "swing.gif").exists()
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -227,25 +244,8 @@ def test_help_lists_the_ready_models(capsys):
     with pytest.raises(SystemExit):
         cli.main(["simulate", "--help"])
     text = capsys.readouterr().out
-    for name in _cli_simulate.READY_NAMES_DYNAMIC:
+    for name in READY:
         assert name in text
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert "simulate" in capsys.readouterr().out
-
-
-def test_animation_frames_and_points():
-    from jaxmb import _animate
-
-    frames = _animate._frames(1001, _animate.MAX_FRAMES)
-    assert len(frames) == 300 and frames[0] == 0 and frames[-1] == 1000
-    assert np.all(np.diff(frames) > 0)
-    np.testing.assert_array_equal(_animate._frames(21, 300), np.arange(21))
-    # the double pendulum: bob1 is drawn from its pivot to the second pin, bob2 from its
-    # pin to its reference point; the ground has the fixed pivot
-    m = _cli_simulate.load_dynamic_model("double-pendulum")[0]
-    moving, ground = _animate.body_points(m.mechanism, m.params)
-    assert [b.name for b, _ in moving] == ["bob1", "bob2"]
-    np.testing.assert_array_equal(moving[0][1], [[-1.0, 0.0], [0.0, 0.0]])
-    np.testing.assert_array_equal(moving[1][1], [[-1.0, 0.0]])
-    np.testing.assert_array_equal(ground, [[0.0, 0.0]])

@@ -599,7 +599,7 @@ def test_slider_crank_motion_matches_closed_form():
 
 
 # ---------------------------------------------------------------------------------------------
-# cons.batched: one term over a batch of states, compiled and tuned by jaxmb
+# cons.batched: one term over a batch of states, in one compiled call
 
 
 def _shared(case, i=0):
@@ -635,41 +635,6 @@ def test_batched_term_on_columns_matches_sympy(tcase, term):
     cols = [np.ascontiguousarray(x.T) for x in (case.q, case.qd, case.qdd)]
     got = np.moveaxis(np.asarray(f(*_args(term, *cols, case.t, p))), -1, 0)
     assert_close(got, case.ref(term, case.q, case.qd, case.qdd, case.t, p_batch))
-
-
-def test_batched_records_one_tuned_choice_per_signature():
-    case = _make_case("slider_crank")
-    fn = case.system.fn
-    cons = jaxmb.Constraints(lambda q, t, p: fn(q, t, p))  # a function no other test used
-    f = cons.batched("acceleration_rhs")
-    # equal Constraints (the same function) share one BatchedTerm: its compiles and choices
-    assert f is jaxmb.Constraints(cons.fn).batched("acceleration_rhs")
-    p, _ = _shared(case)
-    f(case.q, case.qd, case.t, p)
-    f(case.q, case.qd, case.t, p)
-    f(case.q[:64], case.qd[:64], case.t[:64], p)
-    assert len(f.choices) == 2
-    tuned = jaxmb._compile.tuning()
-    assert f.variants == (("default", "legacy emitters") if tuned else ("default",))
-    for sig, choice in f.choices.items():
-        if tuned:  # both variants compiled and timed, the faster kept
-            times = f.timings[sig]
-            assert set(times) == set(f.variants) and choice == min(times, key=times.get)
-            assert all(np.isfinite(v) and v > 0 for v in times.values())
-        else:
-            assert choice == "default" and sig not in f.timings
-
-
-def test_batched_with_xla_defaults_times_nothing(monkeypatch):
-    monkeypatch.setenv("JAXMB_XLA_DEFAULTS", "1")
-    case = _make_case("rheonomic")
-    # a fresh function object: its own BatchedTerm and choices
-    cons = jaxmb.Constraints(lambda q, t, p: case.system.fn(q, t, p))
-    f = cons.batched("C_dot")
-    p, p_batch = _shared(case)
-    assert_close(f(case.q, case.qd, case.t, p),
-                 case.ref("C_dot", case.q, case.qd, case.qdd, case.t, p_batch))
-    assert list(f.choices.values()) == ["default"] and not f.timings
 
 
 def test_batched_under_jit_vmap_and_grad():

@@ -12,7 +12,6 @@ from scipy.special import ellipk
 import jaxmb
 from jaxmb import DynamicsStatus, models, rotations
 from jaxmb.mechanisms import Mechanism, param, planar, spatial
-from jaxmb.models import _andrews
 
 TIGHT = dict(rtol=1e-10, atol=1e-12)
 
@@ -180,13 +179,13 @@ def test_andrews_squeezer_against_the_published_reference():
     """The IVP test set's problem andrews: positions at t = 0.03 (reference by PSIDE at
     1e-14) from the consistent initial state."""
     m = models.andrews_squeezer(driven=False)
-    res = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, np.array([0.0, _andrews.REFERENCE_T]),
+    t_ref, q_ref, v_ref = models.andrews_squeezer_reference()
+    res = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, np.array([0.0, t_ref]),
                          m.params, rtol=1e-10, atol=1e-10)
     assert np.asarray(res.ok).all()
     q, v = np.asarray(res.q[-1]), np.asarray(res.q_dot[-1])
-    assert np.max(np.abs(q - _andrews.REFERENCE_Q) / np.abs(_andrews.REFERENCE_Q)) < 1e-8
-    assert np.max(np.abs(v - _andrews.REFERENCE_Q_DOT) / np.abs(_andrews.REFERENCE_Q_DOT)) \
-        < 1e-6
+    assert np.max(np.abs(q - q_ref) / np.abs(q_ref)) < 1e-8
+    assert np.max(np.abs(v - v_ref) / np.abs(v_ref)) < 1e-6
 
 
 def test_heavy_top_precesses_steadily_and_conserves_what_it_should():

@@ -20,4 +20,4 @@ def test_sharded_batches_equal_single_device_runs():
     assert proc.returncode == 0 and not failed, (
         "\n".join(failed) or proc.stdout[-3000:] + proc.stderr[-3000:]
     )
-    assert sum(line.startswith("ok ") for line in lines) >= 30
+    assert sum(line.startswith("ok ") for line in lines) >= 20

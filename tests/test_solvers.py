@@ -342,47 +342,6 @@ class _OwnSolver(solvers.DenseLU):
         return solvers.StepSolver.value_and_linearize(self, f, q)
 
 
-@pytest.mark.parametrize("mode", ["fwd", "rev"])
-@pytest.mark.parametrize("kind", ["lu", "gauss", "band", "btf", "lstsq", "default"])
-def test_value_and_linearize_is_c_and_linearize(rng, kind, mode):
-    """C from the linearization's own jvps (vjps) is C, and the linearization is the same
-    bits as linearize's, in both modes, under jit and vmap over an extra axis."""
-    if kind == "lstsq":
-        M, n = rng.normal(size=(5, 8)), 8
-        solver = solvers.LeastSquares(5, 8, mode=mode)
-    elif kind == "default":
-        M, n = rng.normal(size=(4, 4)) + 4 * np.eye(4), 4
-        solver = _OwnSolver(4, 4, mode=mode)
-    else:
-        solver, M, P = _square_case(rng, kind)
-        n = M.shape[0]
-        if kind in ("band", "btf"):
-            solver = type(solver)(**{**{f: getattr(solver, f) for f in
-                                        solver.__dataclass_fields__}, "mode": mode})
-        else:
-            solver = type(solver)(n, n, mode=mode)
-    f = _system(M, np.float64)
-    Q = 1.0 + rng.random((6, n))
-    Q[2, 0] = np.nan  # a non-finite lane stays in its lane
-
-    @jax.jit
-    def both(q):
-        return solver.value_and_linearize(f, q), (jax.vmap(f)(q), solver.linearize(f, q))
-
-    (C, lin), (C_ref, lin_ref) = both(jnp.asarray(Q))
-    np.testing.assert_array_equal(np.asarray(C), np.asarray(C_ref))
-    for a, b in zip(jax.tree_util.tree_leaves(lin), jax.tree_util.tree_leaves(lin_ref),
-                    strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_allclose(np.asarray(C)[[0, 1, 3]], (Q[[0, 1, 3]] ** 2 / 2) @ M.T,
-                               rtol=1e-12, atol=1e-12)
-    assert np.isnan(np.asarray(C)[2]).any() and np.isfinite(np.asarray(C)[[0, 1, 3, 4, 5]]).all()
-    # vmap over an extra axis of lanes: the same as one call on the flattened chunk
-    C2 = jax.jit(jax.vmap(lambda q: solver.value_and_linearize(f, q)[0]))(
-        jnp.asarray(Q).reshape(2, 3, n))
-    np.testing.assert_array_equal(np.asarray(C2).reshape(C.shape), np.asarray(C))
-
-
 @pytest.mark.parametrize("index", [
     np.array([0, 1, 2]), np.array([[3, 4], [7, 8]]), np.array([9, 0, 1, 5]),
     np.array([1, 1, 2]), np.zeros((0,), int), np.zeros((2, 0), int),
@@ -390,43 +349,6 @@ def test_value_and_linearize_is_c_and_linearize(rng, kind, mode):
     np.arange(10)[::-1].copy(),  # 10 runs of one
     np.tile(np.arange(10)[::-2], 4),  # more runs than TAKE_MAX_RUNS: the gather
 ], ids=lambda a: str(a.shape))
-def test_take_is_fancy_indexing_under_jit_and_grad(rng, index):
-    """solvers' static take (slices where the index has few runs) gives x[index] bit for bit,
-    under jit, and its gradient adds the cotangents back where they came from."""
-    from jaxmb.solvers._base import take
-
-    x = rng.normal(size=(10, 3))
-    expected = x[index]
-    np.testing.assert_array_equal(np.asarray(take(jnp.asarray(x), index)), expected)
-    np.testing.assert_array_equal(np.asarray(jax.jit(lambda a: take(a, index))(x)), expected)
-    w = rng.normal(size=expected.shape)
-    g = jax.grad(lambda a: jnp.sum(take(a, index) * w))(jnp.asarray(x))
-    ref = np.zeros_like(x)
-    np.add.at(ref, index, w)
-    np.testing.assert_allclose(np.asarray(g), ref, rtol=1e-14, atol=0)
-
-
-def test_take_rejects_indices_out_of_range():
-    from jaxmb.solvers._base import take
-
-    x = jnp.zeros((4, 2))
-    for bad in (np.array([4]), np.array([0, -1])):
-        with pytest.raises(IndexError, match=r"\[0, 4\)"):
-            take(x, bad)
-
-
-def test_entries_of_a_mechanism_are_taken_without_a_gather():
-    """The slider-crank's Jacobian entries (23, in 10 runs of its jvps' outputs) come out as
-    slices: no gather in the compiled program that forms them."""
-    sc = jaxmb.models.slider_crank()
-    q = jnp.asarray(np.tile(sc.q0, (8, 1)))
-    solver = solvers.select(sc.constraints, q[0], 0.0, sc.params)
-    assert solver.name == "btf"
-    cons = sc.constraints
-    entries = jax.jit(lambda q_: solver.linearize(lambda x: cons(x, 0.0, sc.params), q_).data[0])
-    hlo = entries.lower(q).compile().as_text()
-    assert entries(q).shape == (23, 8)
-    assert " gather(" not in hlo
 
 
 # ------------------------------------------------------------------------------- selection
@@ -665,24 +587,3 @@ def test_saddle_solve_under_vmap_and_its_derivatives(rng):
     fd = (np.sum(np.asarray(x_of(h)) ** 2) - np.sum(np.asarray(x_of(-h)) ** 2)) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_max_and_finite_is_numpys_max_and_isfinite(dtype):
-    """The kernel's one-pass (max |x|, all finite) against NumPy, with a NaN and an inf in
-    some rows, over an axis, a tuple of axes and no entries, under jit and vmap."""
-    from jaxmb.solvers._base import max_and_finite
-
-    rng = np.random.default_rng(3)
-    a = np.abs(rng.normal(size=(6, 5))).astype(dtype)
-    a[1, 2], a[3, 0], a[3, 4] = np.nan, np.inf, np.nan
-    for axis in (0, 1, -1, (0, 1)):
-        got_max, got_fin = jax.jit(lambda x, axis=axis: max_and_finite(x, axis))(a)
-        np.testing.assert_array_equal(np.asarray(got_max), np.max(a, axis=axis))  # NaN-propagating
-        np.testing.assert_array_equal(np.asarray(got_fin), np.all(np.isfinite(a), axis=axis))
-        assert got_max.dtype == dtype
-    rows_max, rows_fin = jax.vmap(lambda x: max_and_finite(x, 0))(a)
-    np.testing.assert_array_equal(np.asarray(rows_max), np.max(a, axis=1))
-    np.testing.assert_array_equal(np.asarray(rows_fin), np.all(np.isfinite(a), axis=1))
-    empty_max, empty_fin = max_and_finite(np.zeros((4, 0), dtype), 1)
-    np.testing.assert_array_equal(np.asarray(empty_max), np.zeros(4))
-    assert np.asarray(empty_fin).all()

@@ -8,6 +8,7 @@ names of its coordinates (in order) and its parameters::
 """
 
 from ._andrews import andrews_squeezer as andrews_squeezer
+from ._andrews import andrews_squeezer_reference as andrews_squeezer_reference
 from ._built import four_bar_built as four_bar_built
 from ._built import four_bar_mechanism as four_bar_mechanism
 from ._built import slider_crank_built as slider_crank_built
@@ -33,6 +34,7 @@ from ._seed import seed_task4 as seed_task4
 __all__ = [
     "Model",
     "andrews_squeezer",
+    "andrews_squeezer_reference",
     "closed_chain",
     "double_pendulum",
     "four_bar",

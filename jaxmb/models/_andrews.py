@@ -145,7 +145,7 @@ def andrews_squeezer(driven: bool = True, beta0: float = float(Q0[0]),
     ``beta = beta0 + omega t``, 7 equations. ``driven=False`` (dynamics): the six closures
     alone, one degree of freedom, with the test set's masses, spring and motor torque as
     ``model.dynamics`` and ``q_dot0`` = 0; integrated from ``q0`` to t = 0.03 it should give the
-    published ``REFERENCE_Q`` and ``REFERENCE_Q_DOT`` of this module.
+    published reference solution, :func:`andrews_squeezer_reference`.
 
     ``q0`` is the test set's consistent configuration at t = 0 (beta = -0.0617 rad); the
     mechanism has other assembly modes, which random guesses find. ``params`` hold the test
@@ -158,3 +158,11 @@ def andrews_squeezer(driven: bool = True, beta0: float = float(Q0[0]),
     params = dict(CONSTANTS, beta0=float(beta0), omega=float(omega))
     return Model(_DRIVEN, Q0.copy(), COORDINATES, params,
                  "Andrews' squeezing mechanism: seven bodies in relative angles, crank driven")
+
+
+def andrews_squeezer_reference():
+    """The Test Set for IVP Solvers' reference solution of Andrews' squeezer:
+    ``(t, q, q_dot)`` at t = 0.03 s, from ``andrews_squeezer(driven=False)``'s ``q0`` at rest
+    (computed there with PSIDE at rtol = atol = 1e-14). NumPy arrays of shape (7,), in the
+    order of the model's coordinates."""
+    return REFERENCE_T, REFERENCE_Q.copy(), REFERENCE_Q_DOT.copy()

@@ -2,9 +2,14 @@
 :class:`jaxmb.Dynamics` as ``model.dynamics``, a consistent ``q0`` and ``q_dot0``.
 
 Planar bodies have their reference point at the centre of mass; angles in radians, SI units.
+Each mechanism is built once (its geometry and masses read ``params``), so every model made
+from it shares one :class:`jaxmb.Dynamics` and one set of compiled functions, whatever its
+parameters and initial state.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -26,12 +31,9 @@ def pendulum(length: float = 1.0, mass: float = 1.0, angle: float = np.pi / 2,
     The period of small swings is 2 pi sqrt(length / gravity); of swings of amplitude a,
     4 sqrt(length / gravity) K(sin^2(a / 2)) (``scipy.special.ellipk``).
     """
-    mech = Mechanism("planar", name="pendulum", gravity=(0.0, -param("g")))
-    bob = mech.add_body("bob", mass=param("m"))
-    mech.add(planar.revolute(mech.ground, bob, (0.0, 0.0), (-param("L"), 0.0)))
     q0 = _at_angle(length, angle)
-    return mech.to_model({"L": float(length), "m": float(mass), "g": float(gravity)}, q0,
-                         "point-mass pendulum on a massless link")
+    params = {"L": float(length), "m": float(mass), "g": float(gravity)}
+    return _mechanism("pendulum").to_model(params, q0, "point-mass pendulum on a massless link")
 
 
 def _at_angle(length, angle, base=(0.0, 0.0)):
@@ -46,16 +48,12 @@ def double_pendulum(lengths=(1.0, 1.0), masses=(1.0, 1.0), angles=(np.pi / 2, np
     """Two point masses on massless links, the first pinned at the origin, gravity along -y.
     Bodies ``bob1`` and ``bob2``; ``angles`` from the downward vertical. Chaotic for large
     angles: its energy is conserved all the same."""
-    mech = Mechanism("planar", name="double_pendulum", gravity=(0.0, -param("g")))
-    b1 = mech.add_body("bob1", mass=param("m1"))
-    b2 = mech.add_body("bob2", mass=param("m2"))
-    mech.add(planar.revolute(mech.ground, b1, (0.0, 0.0), (-param("L1"), 0.0)),
-             planar.revolute(b1, b2, (0.0, 0.0), (-param("L2"), 0.0)))
     q1 = _at_angle(lengths[0], angles[0])
     q2 = _at_angle(lengths[1], angles[1], q1[:2])
     params = {"L1": float(lengths[0]), "L2": float(lengths[1]), "m1": float(masses[0]),
               "m2": float(masses[1]), "g": float(gravity)}
-    return mech.to_model(params, np.concatenate([q1, q2]), "double pendulum of point masses")
+    return _mechanism("double_pendulum").to_model(params, np.concatenate([q1, q2]),
+                                                  "double pendulum of point masses")
 
 
 def slider_crank_dynamics(driven: bool = True, crank: float = 0.2, rod: float = 0.5,
@@ -71,20 +69,7 @@ def slider_crank_dynamics(driven: bool = True, crank: float = 0.2, rod: float = 
     """
     from ._planar import slider_crank_closed_form
 
-    mech = Mechanism("planar", name="slider_crank_dynamics", gravity=(0.0, -param("g")))
-    L1, L2 = param("crank"), param("rod")
-    m1, m2, m3 = param("m1"), param("m2"), param("m3")
-    crank_b = mech.add_body("crank", mass=m1, inertia=m1 * L1 * L1 / 12)
-    rod_b = mech.add_body("rod", mass=m2, inertia=m2 * L2 * L2 / 12)
-    slider = mech.add_body("slider", mass=m3)
-    mech.add(planar.revolute(crank_b, mech.ground, (-L1 / 2, 0), (0, 0)),
-             planar.revolute(crank_b, rod_b, (L1 / 2, 0), (-L2 / 2, 0)),
-             planar.revolute(rod_b, slider, (L2 / 2, 0), (0, 0)),
-             planar.translational(mech.ground, slider, axis_i=(1, 0)))
-    if driven:
-        mech.add(planar.angle_driver(crank_b, lambda t, p: p["omega"] * t))
-    else:
-        mech.add(planar.torque(crank_b, param("torque")))
+    mech = _mechanism("slider_crank_driven" if driven else "slider_crank_free")
     params = {"crank": float(crank), "rod": float(rod), "omega": float(omega),
               "m1": float(masses[0]), "m2": float(masses[1]), "m3": float(masses[2]),
               "g": float(gravity), "torque": float(torque)}
@@ -113,10 +98,7 @@ def heavy_top(mass: float = 1.0, distance: float = 0.05, inertia=(4e-3, 4e-3, 8e
     I1, _, I3 = (float(v) for v in inertia)
     if precession is None:
         precession = heavy_top_precession(mass, distance, I1, I3, tilt, spin, gravity)
-    mech = Mechanism("spatial", name="heavy_top", gravity=(0.0, 0.0, -param("g")))
-    top = mech.add_body("top", mass=param("m"),
-                        inertia=(param("I1"), param("I1"), param("I3")))
-    mech.add(spatial.spherical(mech.ground, top, (0.0, 0.0, 0.0), (0.0, 0.0, -param("l"))))
+    mech = _mechanism("heavy_top")
     p = np.asarray(rot.axis_angle_to_euler_parameters(np.array([1.0, 0.0, 0.0]), tilt))
     A = np.asarray(rot.euler_parameters_to_matrix(p))
     axis = A[:, 2]
@@ -140,3 +122,46 @@ def heavy_top_precession(mass, distance, I1, I3, tilt, spin, gravity=9.81):
     if disc < 0:
         raise ValueError("this top spins too slowly for steady precession at this tilt")
     return (b - np.sqrt(disc)) / (2 * a) if abs(a) > 1e-300 else c / b
+
+
+def _omega_t(t, p):
+    return p["omega"] * t
+
+
+@functools.cache
+def _mechanism(name: str) -> Mechanism:
+    """The mechanism of one ready model, built once: its geometry and masses are params."""
+    if name == "pendulum":
+        mech = Mechanism("planar", name="pendulum", gravity=(0.0, -param("g")))
+        bob = mech.add_body("bob", mass=param("m"))
+        mech.add(planar.revolute(mech.ground, bob, (0.0, 0.0), (-param("L"), 0.0)))
+    elif name == "double_pendulum":
+        mech = Mechanism("planar", name="double_pendulum", gravity=(0.0, -param("g")))
+        b1 = mech.add_body("bob1", mass=param("m1"))
+        b2 = mech.add_body("bob2", mass=param("m2"))
+        mech.add(planar.revolute(mech.ground, b1, (0.0, 0.0), (-param("L1"), 0.0)),
+                 planar.revolute(b1, b2, (0.0, 0.0), (-param("L2"), 0.0)))
+    elif name in ("slider_crank_driven", "slider_crank_free"):
+        mech = Mechanism("planar", name="slider_crank_dynamics", gravity=(0.0, -param("g")))
+        L1, L2 = param("crank"), param("rod")
+        m1, m2, m3 = param("m1"), param("m2"), param("m3")
+        crank_b = mech.add_body("crank", mass=m1, inertia=m1 * L1 * L1 / 12)
+        rod_b = mech.add_body("rod", mass=m2, inertia=m2 * L2 * L2 / 12)
+        slider = mech.add_body("slider", mass=m3)
+        mech.add(planar.revolute(crank_b, mech.ground, (-L1 / 2, 0), (0, 0)),
+                 planar.revolute(crank_b, rod_b, (L1 / 2, 0), (-L2 / 2, 0)),
+                 planar.revolute(rod_b, slider, (L2 / 2, 0), (0, 0)),
+                 planar.translational(mech.ground, slider, axis_i=(1, 0)))
+        if name == "slider_crank_driven":
+            mech.add(planar.angle_driver(crank_b, _omega_t))
+        else:
+            mech.add(planar.torque(crank_b, param("torque")))
+    elif name == "heavy_top":
+        mech = Mechanism("spatial", name="heavy_top", gravity=(0.0, 0.0, -param("g")))
+        top = mech.add_body("top", mass=param("m"),
+                            inertia=(param("I1"), param("I1"), param("I3")))
+        mech.add(spatial.spherical(mech.ground, top, (0.0, 0.0, 0.0),
+                                   (0.0, 0.0, -param("l"))))
+    else:
+        raise KeyError(name)
+    return mech

@@ -2,20 +2,21 @@
 
 A Newton pass linearizes C at every running lane's q_k (the step solver's form of C_q and its
 norm), solves C_q dq = -C for the step, takes it, and evaluates C at q_{k+1}, which decides at
-once whether q_{k+1} solves; finished lanes are carried unchanged. Where C's transcendental
-functions are buffered, C_q at q_{k+1} comes from the same evaluation and is the next pass's
-(see :func:`_lane_functions`). The globalised methods add Levenberg-Marquardt passes
-(``_lm``): ``method="lm"`` takes only those, ``method="auto"`` Newton passes until a lane's
-Newton step is singular or leaves the domain of C, or max|C| has not improved for ``STALL``
-passes, or ``NEWTON_PASSES`` have not converged, and then Levenberg-Marquardt passes from the
-lane's own guess: a guess converges when either method takes it to a root.
-Every lane ends with an honest :class:`Status`: a NaN never counts as converged, and a lane
-that fails keeps its last finite iterate without touching any other lane.
+once whether q_{k+1} solves; finished lanes are carried unchanged. The globalised methods add
+Levenberg-Marquardt passes (``_lm``): ``method="lm"`` takes only those, ``method="auto"``
+Newton passes until a lane's Newton step is singular or leaves the domain of C, or max|C| has
+not improved for ``STALL`` passes, or ``NEWTON_PASSES`` have not converged, and then
+Levenberg-Marquardt passes from the lane's own guess: a guess converges when either method
+takes it to a root. Every lane ends with an honest :class:`Status`: a NaN never counts as
+converged, and a lane that fails keeps its last finite iterate without touching any other lane.
+
+:func:`run_lanes` is the one loop every entry point runs (solve, solve_batch, the kinematic
+sweeps, the projections of a simulation); :func:`run_queue` runs the same passes over lanes
+that refill themselves from a queue (the speed device ``queue``).
 """
 
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -23,11 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import solvers
-from .._compile import abstract_key, jaxpr_key
 from ..solvers import StepSolver
 from ..solvers._base import max_and_finite
 from ._lm import init_lm, lm_pass
-from ._program import buffered, buffers, flatten, replay
+from ._program import buffered, flatten, replay
 from ._types import HANDOFF, RUNNING, Status, default_tolerances, first_true
 
 __all__ = ["DEFAULT_MAX_ITER", "METHODS", "NEWTON_PASSES", "STALL", "Options", "State",
@@ -56,6 +56,7 @@ class Options(NamedTuple):
     damped: bool = False
     method: str = "newton"
     per_matrix: bool = False  # LAPACK one matrix per call (sharded CPU devices)
+    buffered: bool = True  # the speed device "buffering" (see _program.py)
 
 
 class State(NamedTuple):
@@ -156,29 +157,9 @@ def _lane_step(f, opts: Options, q, r, dq):
     return _backtrack(f, q, r, dq) if opts.damped else q + dq
 
 
-def _evaluated(f, solver: StepSolver, opts: Options, joint, q):
-    """(C at every lane of ``q``, its max-norms, whether finite, and C_q there): the carry a
-    pass reads. With ``joint`` (see :func:`_lane_functions`) Newton passes take C_q from the
-    same evaluation as C; otherwise they form C_q at the start of the pass, and
-    Levenberg-Marquardt passes their own: the carry holds none (None)."""
-    if opts.method == "lm" or not joint:
-        return (*jax.vmap(lambda x: _residual(f, x))(q), None)
-    r, lin = solver.value_and_linearize(f, q)
-    return (*jax.vmap(_described)(r), lin)
-
-
-@functools.partial(jax.jit, static_argnames=("cons", "solver", "opts"))
-def _joint_evaluated(q, t, params, cons, solver, opts):
-    return _evaluated(_replayed(cons, t, params)[0], solver, opts, True, q)
-
-
-def _evaluator(cons, solver: StepSolver, opts: Options, f, joint, t, params):
-    """:func:`_evaluated` as a function of the lanes' q. With ``joint`` (t traced), a jit of it:
-    a kernel evaluates at its first lanes and at every trial point, and the jit is traced and
-    lowered once for both (XLA inlines it)."""
-    if not joint:
-        return lambda q: _evaluated(f, solver, opts, joint, q)
-    return lambda q: _joint_evaluated(q, t, params, cons=cons, solver=solver, opts=opts)
+def _residuals(f, q):
+    """C at every lane of ``q``, its max-norms and whether it is finite."""
+    return jax.vmap(lambda x: _residual(f, x))(q)
 
 
 class Watch(NamedTuple):
@@ -261,81 +242,53 @@ def _lane_apply(st: State, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, d: D
         d.stepped | r_finite
 
 
-def _newton_pass(f, solver, opts, evaluate, st, r, rnorm, r_finite, lin, tolerance):
-    """A Newton pass of every lane of ``st`` from C and C_q (``lin``, None: formed here) at its
-    q: the new state, and C (its max-norms, finiteness) and C_q (``evaluate``) at the
-    lanes' new q.
-
-    C_q is that of the trial point for every lane: a lane still running after the pass has
-    taken its step, and a finished one never reads C_q again."""
-    lin = solver.linearize(f, st.q) if lin is None else lin
+def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
+    """A Newton pass of every lane of ``st`` from C at its q: the new state, and C (its
+    max-norms, finiteness) at the lanes' new q."""
+    lin = solver.linearize(f, st.q)
     tol = jax.vmap(tolerance)(lin.scale, st.q)
     dq, singular = solver.solve(lin, -r, tol)
     q_new = jax.vmap(lambda *a: _lane_step(f, opts, *a))(st.q, r, dq)
-    r_new, rnorm_new, r_new_finite, lin_new = evaluate(q_new)
+    r_new, rnorm_new, r_new_finite = _residuals(f, q_new)
+
     # the decision feeds every field's update: computed once, as buffers
-    decision = buffered(lambda a: jax.vmap(lambda *x: _lane_decide(opts, *x))(*a),
-                        (st, rnorm, r_finite, tol, singular, lin.finite, q_new, rnorm_new,
-                         r_new_finite), rnorm)
-    return (*jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new,
-                                   decision), lin_new)
+    def decide(a):
+        return jax.vmap(lambda *x: _lane_decide(opts, *x))(*a)
+
+    args = (st, rnorm, r_finite, tol, singular, lin.finite, q_new, rnorm_new, r_new_finite)
+    decision = buffered(decide, args, rnorm) if opts.buffered else decide(args)
+    return jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, decision)
 
 
-def constraints_key(cons, q, t, params) -> str:
-    """A text naming what the kernels take from ``cons`` at a lane's shape, the same in every
-    process: the jaxpr of C (with its constants' values; the trace ``solvers.select`` made)
-    and how C_q is formed."""
-    return _constraints_key(cons, *abstract_key((q, t, params)))
+def _lane_functions(cons, opts: Options, t, params, atol, rtol):
+    """C of one lane at the guesses' dtype, and the tolerance of a lane.
 
-
-@functools.lru_cache(maxsize=256)
-def _constraints_key(cons, tree, avals):
-    # solvers.program's cache holds the jaxpr; this one saves printing it again
-    closed = solvers._program(cons, tree, avals)
-    return f"{cons.jacobian}\n{jaxpr_key(closed)}"
-
-
-def _lane_functions(cons, t, params, atol, rtol, q):
-    """C of one lane at the guesses' dtype, the tolerance of a lane, and whether Newton passes
-    take C and C_q at each trial point from one evaluation (``q``: the lanes' guesses).
-
-    They do where C has transcendental functions of scalars and t is traced, so that those
-    are buffered (``_program``): C then costs about what its functions cost, and the
-    linearization evaluates them anyway. Elsewhere evaluating C_q at the trial point costs
-    more than the residual it saves: a call also forms C_q at its last iterate, which the
-    lanes finishing there never use (the closed loops' C_q takes about six jvps).
+    With the speed device ``buffering`` (``opts.buffered``) and a traced t, C is replayed from
+    its jaxpr with its transcendental functions of scalars evaluated in conditionals
+    (``_program``), so that XLA does not recompute them in every fusion that reads them; C is
+    traced from Python once per lane shape and dtype, and every further use (the residual, the
+    linearization's jvps, the trial point) replays that jaxpr. Otherwise it is the user's C.
     """
-    f, program = _replayed(cons, t, params)
-
     def tolerance(scale, q):
         return _tolerance(atol, rtol, scale, q)
 
-    joint = isinstance(t, jax.core.Tracer) and buffers(program(q.shape[1:], q.dtype))
-    return f, tolerance, joint
+    leaves = jax.tree_util.tree_leaves((t, params))
+    if not (opts.buffered and isinstance(t, jax.core.Tracer)):
+        def plain(q):
+            return cons._call(q, t, params).astype(q.dtype)
 
-
-def _replayed(cons, t, params):
-    """C of one lane at its q's dtype, replayed from the jaxpr of C, and that jaxpr by lane
-    shape and dtype; C's transcendental functions are buffered where t is traced."""
+        return plain, tolerance
     cache = {}
-    witness = t if isinstance(t, jax.core.Tracer) else None
-
-    def program(shape, dtype):
-        # C is traced from Python once per lane shape and dtype; every further use (the
-        # residual, the linearization's jvps, the trial point) replays its jaxpr, which costs
-        # far less to trace than the user's Python under vmap and jvp
-        key = (shape, dtype)
-        if key not in cache:
-            lane = jax.ShapeDtypeStruct(shape, dtype)
-            cache[key] = flatten(solvers.program(cons, lane, t, params))
-        return cache[key]
 
     def f(q):
-        leaves = jax.tree_util.tree_leaves((t, params))
-        r = replay(program(q.shape, q.dtype), [q, *leaves], witness)[0]
+        key = (q.shape, q.dtype)
+        if key not in cache:
+            lane = jax.ShapeDtypeStruct(q.shape, q.dtype)
+            cache[key] = flatten(solvers.program(cons, lane, t, params))
+        r = replay(cache[key], [q, *leaves], t)[0]
         return r.astype(q.dtype)  # the guesses' dtype: float64 params must not promote C
 
-    return f, program
+    return f, tolerance
 
 
 def _where_lanes(mask, new, old):
@@ -345,44 +298,41 @@ def _where_lanes(mask, new, old):
 
 
 def _count(mask):
-    """The number of true lanes of ``mask``. Summed in float32, exact below 2**24 lanes: XLA:CPU
-    splits an integer sum over a chunk into a tree of three reductions, each a kernel of its
-    own to compile and launch, where a float sum is one."""
-    return jnp.sum(mask, dtype=jnp.float32).astype(jnp.int32)
+    """The number of true lanes of ``mask``."""
+    return jnp.sum(mask, dtype=jnp.int32)
 
 
 def _running(status):
     return _count(status == RUNNING)
 
 
-def _pass(f, solver, opts, tolerance, evaluate, carry):
-    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite, C_q) (see
-    :func:`_evaluated`); finished lanes are carried unchanged."""
-    st, r, rnorm, r_finite, lin = carry
+def _pass(f, solver, opts, tolerance, carry):
+    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite); finished
+    lanes are carried unchanged."""
+    st, r, rnorm, r_finite = carry
     active = st.status == RUNNING
     carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
     if opts.method == "lm":
         new = lm_pass(f, solver.mode, opts, *carry, tolerance)
-        return (*_where_lanes(active, new, (st, r, rnorm, r_finite)), None)
+        return _where_lanes(active, new, (st, r, rnorm, r_finite))
     # a Newton pass leaves a finished lane as it is by itself (no second masking), except the
     # residual, zeroed above where not finite
-    new, r2, rn2, rf2, lin2 = _newton_pass(f, solver, opts, evaluate, *carry, lin, tolerance)
-    return new, jnp.where(active[:, None], r2, r), rn2, rf2, lin2
+    new, r2, rn2, rf2 = _newton_pass(f, solver, opts, *carry, tolerance)
+    return new, jnp.where(active[:, None], r2, r), rn2, rf2
 
 
 def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
               exit_active):
     """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
     are (then the caller repacks the running ones into fewer lanes)."""
-    f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, state.q)
-    evaluate = _evaluator(cons, solver, opts, f, joint, t, params)
+    f, tolerance = _lane_functions(cons, opts, t, params, atol, rtol)
 
     def cond(carry):
         count = _running(carry[0].status)
         return (count > 0) & (count > exit_active)
 
-    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, evaluate, c),
-                              (state, *evaluate(state.q)))[0]
+    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, c),
+                              (state, *_residuals(f, state.q)))[0]
 
 
 _RESULT_FIELDS = ("q", "k", "status", "residual_norm", "step_norm")
@@ -400,8 +350,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     One call serves many chunks' worth of guesses: no host round trip between them, and no
     lane waits for a chunk's slowest guess while the queue has work.
     """
-    f, tolerance, joint = _lane_functions(cons, t, params, atol, rtol, queue.q)
-    evaluate = _evaluator(cons, solver, opts, f, joint, t, params)
+    f, tolerance = _lane_functions(cons, opts, t, params, atol, rtol)
     S = queue.q.shape[0]
     count = jnp.minimum(jnp.asarray(count, jnp.int32), S)
 
@@ -413,7 +362,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
             for name in fields})
 
     def refill(c):
-        (st, r, rnorm, r_finite, _), slot, nxt, queue = c
+        (st, r, rnorm, r_finite), slot, nxt, queue = c
         finished = (st.status != RUNNING) & (slot >= 0)
         # a finished lane's result; q_prev and the method's carry matter only while running
         queue = write_back(queue, st, finished, slot, _RESULT_FIELDS)
@@ -424,13 +373,10 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         fresh = init_state(queue.q[row], opts, k=queue.k[row])
         fresh = fresh._replace(status=queue.status[row])
         st = _where_lanes(load, fresh, st)
-        *rr, lin = evaluate(st.q)
-        r, rnorm, r_finite = _where_lanes(load, tuple(rr), (r, rnorm, r_finite))
-        # C_q is taken afresh at every lane (the step solver's form of it has no common lane
-        # axis to select on): at a lane not loaded, the C_q of the q it is at, as carried
+        r, rnorm, r_finite = _where_lanes(load, _residuals(f, st.q), (r, rnorm, r_finite))
         slot = jnp.where(load, src, jnp.where(finished, -1, slot))
         nxt = jnp.minimum(nxt + _count(finished), count)
-        return (st, r, rnorm, r_finite, lin), slot, nxt, queue
+        return (st, r, rnorm, r_finite), slot, nxt, queue
 
     def cond(c):
         (st, *_), _, nxt, _ = c
@@ -445,7 +391,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
                          lambda c: c, c)
         lanes_c, slot, nxt, queue = c
-        return _pass(f, solver, opts, tolerance, evaluate, lanes_c), slot, nxt, queue
+        return _pass(f, solver, opts, tolerance, lanes_c), slot, nxt, queue
 
     slot = jnp.arange(lanes, dtype=jnp.int32)
     first = jax.tree_util.tree_map(lambda a: a[:lanes], queue)
@@ -453,7 +399,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     first = first._replace(status=jnp.where(loaded, first.status, Status.CONVERGED))
     slot = jnp.where(loaded, slot, -1)
     nxt = jnp.minimum(jnp.asarray(lanes, jnp.int32), count)
-    c = ((first, *evaluate(first.q)), slot, nxt, queue)
+    c = ((first, *_residuals(f, first.q)), slot, nxt, queue)
     (st, *_), slot, _, queue = jax.lax.while_loop(cond, body, c)
     return write_back(queue, st, slot >= 0, slot)
 

@@ -14,7 +14,7 @@ one per chunk), and the stragglers it leaves go through the chunks as above.
 
 from __future__ import annotations
 
-import functools
+import logging
 import os
 import sys
 import threading
@@ -25,14 +25,16 @@ import jax
 import jax.extend.core as jcore
 import numpy as np
 
-from .. import solvers
-from .._compile import stable_key, stored_kernel
-from ..solvers import StepSolver
+from .. import _speed, solvers
+from .._compile import abstract_key, kernel, per_function
 from .._jaxpr import subjaxprs
-from ._kernel import constraints_key, init_state, phases, restart, run_lanes
+from ..solvers import StepSolver
+from ._kernel import init_state, phases, restart, run_lanes
 from ._lm import UNROLL_MAX_N as LM_UNROLL_MAX_N
 from ._sharding import put_sharded, queue_sharded, segment_sharded
 from ._types import HANDOFF, RUNNING, Status
+
+logger = logging.getLogger("jaxmb")
 
 __all__ = ["chunk_threads", "lanes_per_chunk", "run_batch"]
 
@@ -66,7 +68,7 @@ def chunk_threads(solver: StepSolver, itemsize: int, lanes: int, memory_budget: 
     process may use when the default backend is the CPU (1 on accelerators, whose executions
     queue on the device anyway), and never more than ``memory_budget`` holds."""
     if threads is None:
-        if jax.default_backend() != "cpu":
+        if jax.default_backend() != "cpu" or not _speed.enabled("threads"):
             return 1
         threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
             else os.cpu_count() or 1
@@ -75,38 +77,64 @@ def chunk_threads(solver: StepSolver, itemsize: int, lanes: int, memory_budget: 
     return int(max(1, min(threads, fit)))
 
 
-# the jax.lax.linalg primitives, which call LAPACK (or BLAS) on the CPU
-_LAPACK_PRIMITIVES = frozenset({
-    "cholesky", "cholesky_update", "eig", "eigh", "geqp3", "geqrf", "hessenberg",
-    "householder_product", "lu", "ormqr", "qr", "schur", "svd", "tridiagonal",
-    "tridiagonal_solve", "triangular_solve"})
+# primitives XLA compiles into its own code on the CPU (no call into a library such as LAPACK,
+# nor back into Python); any other primitive in C makes its chunks run one at a time
+_XLA_NATIVE = frozenset("""
+    abs acos acosh add and argmax argmin asin asinh atan atan2 atanh bitcast_convert_type
+    broadcast_in_dim cbrt ceil clamp closed_call complex concatenate cond conj
+    convert_element_type copy
+    copy_p cos cosh cumlogsumexp cummax cummin cumprod cumsum custom_jvp_call custom_vjp_call
+    custom_vjp_call_jaxpr digamma div dot_general dynamic_slice dynamic_update_slice eq erf
+    erf_inv erfc exp exp2 expand_dims expm1 floor gather ge gt igamma imag integer_pow iota
+    is_finite jit le lgamma log log1p logistic lt max min mul ne neg nextafter not or pad pjit
+    optimization_barrier population_count pow real reduce_and reduce_max reduce_min reduce_or
+    reduce_precision reduce_prod reduce_sum reduce_xor rem remat reshape rev round rsqrt scan
+    scatter scatter-add scatter_add scatter_max scatter_min scatter_mul select_and_gather_add
+    select_n shift_left shift_right_arithmetic
+    shift_right_logical sign sin sinh slice sort split sqrt square squeeze stack stop_gradient
+    sub tan tanh transpose while xor
+""".split())
 
 
-def _calls_lapack(jaxpr: jcore.Jaxpr) -> bool:
-    """Whether a jaxpr, or one nested in it (a cond's branches, a loop's body), holds a
-    LAPACK primitive."""
-    return (any(eqn.primitive.name in _LAPACK_PRIMITIVES for eqn in jaxpr.eqns)
-            or any(_calls_lapack(sub) for eqn in jaxpr.eqns for sub in subjaxprs(eqn.params)))
+def _foreign(jaxpr: jcore.Jaxpr) -> set:
+    """The primitives of a jaxpr, and of those nested in it (a cond's branches, a loop's
+    body), that are not in ``_XLA_NATIVE``."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name not in _XLA_NATIVE:
+            names.add(eqn.primitive.name)
+        for sub in subjaxprs(eqn.params):
+            names |= _foreign(sub)
+    return names
 
 
-@functools.lru_cache(maxsize=256)
-def _program_calls_lapack(program: jcore.ClosedJaxpr) -> bool:
-    """:func:`_calls_lapack` once per traced C (``solvers.program`` keeps the same object per
-    function and shapes); the walk would otherwise cost every call about 0.15 ms."""
-    return _calls_lapack(program.jaxpr)
+def _identity(cons):
+    return cons.fn, cons.jacobian
 
 
-def _concurrent_ok(cons, solver: StepSolver, opts, lane, t, params) -> bool:
-    """Whether a phase's chunks may run as concurrent executions: not when its passes call
-    LAPACK (the step solver, Levenberg-Marquardt's damped solve above UNROLL_MAX_N, or C
-    itself). jaxlib's batched CPU LAPACK kernels spread a call over the thread pool that the
-    executions themselves run on, and concurrent calls can starve each other into a deadlock
-    (as across host devices; jaxlib 0.10)."""
-    if solver.sharded("cpu") != solver:
-        return False
+@per_function(_identity)
+def _foreign_in_c(cons, tree, avals):
+    """:func:`_foreign` of the program of C, once per function and shapes (the walk would
+    otherwise cost every call about 0.15 ms)."""
+    return frozenset(_foreign(solvers._program(cons, tree, avals).jaxpr))
+
+
+def _not_concurrent(cons, solver: StepSolver, opts, lane, t, params) -> str | None:
+    """Why a phase's chunks may not run as concurrent executions, or None where they may:
+    only where their passes stay inside XLA's own code. The dense and least-squares step
+    solvers, Levenberg-Marquardt's damped solve above UNROLL_MAX_N and a C that uses
+    ``jax.numpy.linalg`` call LAPACK, whose batched CPU kernels spread a call over the thread
+    pool that the executions themselves run on: concurrent calls can starve each other into a
+    deadlock. A primitive jaxmb does not know counts as such a call."""
+    if solver.calls_lapack:
+        return f"the {solver.name!r} step solver calls LAPACK"
     if opts.method == "lm" and lane.shape[0] > LM_UNROLL_MAX_N:
-        return False
-    return not _program_calls_lapack(solvers.program(cons, lane, t, params))
+        return f"Levenberg-Marquardt's damped solve calls LAPACK above {LM_UNROLL_MAX_N} " \
+               "coordinates"
+    foreign = _foreign_in_c(cons, *abstract_key((lane, t, params)))
+    if foreign:
+        return f"C uses {', '.join(sorted(foreign))}, which may call outside XLA's own code"
+    return None
 
 
 _POOLS: dict = {}  # threads -> the pool chunks run on, made at the first concurrent round
@@ -129,17 +157,7 @@ QUEUE_CHUNKS = 16  # a queue call takes up to this many chunks' worth of guesses
 REFILL_FRACTION = 8  # lanes refill once 1/REFILL_FRACTION of them have finished
 
 
-def _segment_key(static, dynamic):
-    q = dynamic["state"].q
-    return "\n".join([constraints_key(static["cons"], jax.ShapeDtypeStruct(q.shape[1:], q.dtype),
-                                       dynamic["t"], dynamic["params"]),
-                      stable_key(static["solver"]), stable_key(static["opts"])])
-
-
-# the chunk's state is donated: the while loop then runs in its buffers instead of copying
-# them in (eight copies a call, 0.07-0.1 ms of task 4's 0.3-0.4 ms for a call of no pass)
-@stored_kernel(static_argnames=("cons", "solver", "opts"), key=_segment_key,
-               donate_argnames=("state",))
+@kernel(static_argnames=("cons", "solver", "opts"))
 def _segment(cons, solver, opts, state, t, params, atol, rtol, exit_active):
     return run_lanes(cons, solver, opts, state, t, params, atol, rtol, exit_active)
 
@@ -268,16 +286,22 @@ def _run_phase(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, re
     """The chunk loop of one phase over the host state (updated in place)."""
     B, n = state.q.shape
     n_dev = 1 if mesh is None else mesh.devices.size
-    if mesh is not None and B > lanes * n_dev:
+    if mesh is not None and B > lanes * n_dev and _speed.enabled("queue"):
         # over several devices, refilling lanes: one call per device for many chunks, where
         # a call per chunk spends more time handing lanes to the devices than they save
         _run_queues(cons, solver, opts, state, t, params, atol, rtol, lanes, mesh, report)
         pending = np.flatnonzero(state.status == RUNNING)
     else:
         pending = np.arange(B)
-    if threads > 1 and (mesh is not None or not _concurrent_ok(
-            cons, solver, opts, jax.ShapeDtypeStruct((n,), state.q.dtype), t, params)):
-        threads = 1
+    if threads > 1 and mesh is None:
+        why = _not_concurrent(cons, solver, opts, jax.ShapeDtypeStruct((n,), state.q.dtype),
+                              t, params)
+        if why:
+            logger.info("jaxmb: solve_batch runs its chunks one at a time, not on %d threads: "
+                        "%s", threads, why)
+            threads = 1
+    elif threads > 1:
+        threads = 1  # over several devices each device runs an execution of its own
     exit_fraction = EXIT_FRACTION if threads == 1 else CONCURRENT_EXIT_FRACTION
     small = min(SMALL_CHUNK, lanes)
     rounds = 0

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._compile import kernel_jit
+from .._compile import kernel
 from .._validation import is_traced
 from ._kernel import run_lanes, run_queue
 
@@ -99,7 +99,7 @@ def put_sharded(tree, mesh):
         lambda a: jax.device_put(a, NamedSharding(mesh, lane_spec(np.ndim(a)))), tree)
 
 
-@kernel_jit(static_argnames=("cons", "solver", "opts", "mesh"))
+@kernel(static_argnames=("cons", "solver", "opts", "mesh"))
 def segment_sharded(cons, solver, opts, mesh, state, t, params, atol, rtol, exit_active):
     """:func:`run_lanes` on every device's share of the lanes, each device with its own loop."""
     specs = jax.tree_util.tree_map(lambda a: lane_spec(a.ndim), state)
@@ -113,7 +113,7 @@ def segment_sharded(cons, solver, opts, mesh, state, t, params, atol, rtol, exit
                          check_vma=False)(state)
 
 
-@kernel_jit(static_argnames=("cons", "solver", "opts", "mesh", "lanes"))
+@kernel(static_argnames=("cons", "solver", "opts", "mesh", "lanes"))
 def queue_sharded(cons, solver, opts, mesh, queue, counts, t, params, atol, rtol, lanes,
                   refill_at, exit_active):
     """:func:`run_queue` on every device's share of the queue's rows (``counts``: the real

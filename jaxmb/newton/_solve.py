@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import solvers
-from .._compile import kernel_jit
+from .. import _speed, solvers
+from .._compile import kernel
 from .._validation import (
     batch_of_coordinates,
     coordinates,
@@ -16,6 +16,7 @@ from .._validation import (
     max_iterations,
     nonnegative,
     positive_int,
+    staging,
     time_scalar,
 )
 from ..constraints import as_constraints
@@ -24,15 +25,12 @@ from ._kernel import (
     DEFAULT_MAX_ITER,
     METHODS,
     Options,
-    init_state,
-    phases,
     resolve_tolerances,
-    run_lanes,
     run_phases,
 )
 from ._scheduler import DEFAULT_MEMORY, chunk_threads, lanes_per_chunk, run_batch
 from ._sharding import resolve_devices
-from ._types import HANDOFF, Solution, Status
+from ._types import Solution, Status
 
 __all__ = ["options", "solve", "solve_batch"]
 
@@ -55,7 +53,7 @@ def _solution(cons, st, t, params) -> Solution:
     return Solution(q, st.status, st.k, st.residual_norm, st.step_norm)
 
 
-@kernel_jit(static_argnames=("cons", "solver", "opts"))
+@kernel(static_argnames=("cons", "solver", "opts"))
 def _batch_jit(cons, solver, opts, q0s, t, params, atol, rtol):
     """All phases of ``opts.method`` for every row of ``q0s``, in one traceable program."""
     atol, rtol = resolve_tolerances(q0s.dtype, atol, rtol)
@@ -64,24 +62,13 @@ def _batch_jit(cons, solver, opts, q0s, t, params, atol, rtol):
     return _solution(cons, st, t, params)
 
 
-@kernel_jit(static_argnames=("cons", "solver", "opts"))
-def _phase_jit(cons, solver, opts, q0, k, t, params, atol, rtol):
-    """One phase (a kernel method) for one guess that has taken k updates: the host runs
-    the phases of an untraced :func:`solve` one after another, so a later phase compiles only
-    when a guess reaches it."""
-    atol, rtol = resolve_tolerances(q0.dtype, atol, rtol)
-    st = init_state(q0[None], opts, k=k[None])
-    st = run_lanes(cons, solver, opts, st, t, params, atol, rtol, jnp.zeros((), jnp.int32))
-    return jax.tree_util.tree_map(lambda a: a[0], _solution(cons, st, t, params))
-
-
 def options(atol, rtol, max_iter, damped, method) -> Options:
     """The kernel's static options, checked (``max_iter=None``: the method's default)."""
     nonnegative(atol=atol, rtol=rtol)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     max_iter = DEFAULT_MAX_ITER[method] if max_iter is None else max_iterations(max_iter)
-    return Options(max_iter, bool(damped), method)
+    return Options(max_iter, bool(damped), method, buffered=_speed.enabled("buffering"))
 
 
 _OPTIONS_DOC = """
@@ -115,24 +102,19 @@ _OPTIONS_DOC = """
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None,
           max_iter: int | None = None, method: str = "auto", damped: bool = False,
           linear_solver: str = "auto") -> Solution:
-    cons = as_constraints(fn_or_cons)
     q0 = coordinates(q0, "q0")
-    t = time_scalar(t, q0.dtype)
-    opts = options(atol, rtol, max_iter, damped, method)
-    solver = solvers.select(cons, q0, t, params, linear_solver)
-    if is_traced(q0, t, params):
+    if is_traced(q0, t, params) or staging():
+        cons = as_constraints(fn_or_cons)
+        t = time_scalar(t, q0.dtype)
+        opts = options(atol, rtol, max_iter, damped, method)
+        solver = solvers.select(cons, q0, t, params, linear_solver)
         sol = _batch_jit(cons, solver, opts, q0[None], t, params, atol, rtol)
         return jax.tree_util.tree_map(lambda a: a[0], sol)
-    k = jnp.zeros((), jnp.int32)
-    for phase in phases(opts):
-        sol = _phase_jit(cons, solver, phase, q0, k, t, params, atol, rtol)
-        if is_traced(sol):  # a user's jit around concrete arguments: every phase in its trace
-            sol = _batch_jit(cons, solver, opts, q0[None], t, params, atol, rtol)
-            return jax.tree_util.tree_map(lambda a: a[0], sol)
-        if int(sol.status) != HANDOFF:
-            break
-        k = sol.iterations
-    return sol
+    # one guess is a batch of one, through the host's chunk loop (a later phase compiles only
+    # when the guess reaches it)
+    fields = _host_solve(fn_or_cons, np.asarray(q0)[None], t, params, atol, rtol, max_iter,
+                         method, damped, linear_solver, 1, None, False, None, None)
+    return Solution(*(jax.device_put(f[0]) for f in fields))
 
 
 solve.__doc__ = """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one initial guess.
@@ -165,16 +147,32 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     opts = options(atol, rtol, max_iter, damped, method)
     t = time_scalar(t, q0s.dtype)
     n = q0s.shape[1]
-    if is_traced(q0s, t, params):
+    if is_traced(q0s, t, params) or staging():
         # inside a user's jit or grad: one traced loop over all guesses (every guess then
         # runs as long as the slowest), differentiable
         solver = solvers.select(cons, jax.ShapeDtypeStruct((n,), q0s.dtype), t, params,
                                 linear_solver)
         return _batch_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
+    fields = _host_solve(cons, q0s, t, params, atol, rtol, max_iter, method, damped,
+                         linear_solver, chunk_size, memory_budget, progress, mesh, threads)
+    if out_sharding is not None:
+        q_sharding, lane_sharding = out_sharding
+        return Solution(jax.device_put(fields[0], q_sharding),
+                        *(jax.device_put(f, lane_sharding) for f in fields[1:]))
+    return Solution(*(jax.device_put(f) for f in fields))
+
+
+def _host_solve(fn_or_cons, q0s, t, params, atol, rtol, max_iter, method, damped,
+                linear_solver, chunk_size, memory_budget, progress, mesh, threads):
+    """The host's chunk loop over the rows of the NumPy array ``q0s``: the fields of the
+    :class:`Solution`, as NumPy arrays."""
+    cons = as_constraints(fn_or_cons)
+    opts = options(atol, rtol, max_iter, damped, method)
     dtype = q0s.dtype
+    t = time_scalar(t, dtype)
     atol, rtol = resolve_tolerances(dtype, atol, rtol)
     params = jax.tree_util.tree_map(_on_device, params)
-    solver = solvers.select(cons, jax.ShapeDtypeStruct((n,), dtype), t, params,
+    solver = solvers.select(cons, jax.ShapeDtypeStruct(q0s.shape[1:], dtype), t, params,
                             linear_solver)
     memory_budget = memory_budget or DEFAULT_MEMORY
     if chunk_size is None:
@@ -185,12 +183,7 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
                             None if threads is None else positive_int(threads, "threads"))
     state = run_batch(cons, solver, opts, q0s, t, params, atol, rtol, lanes, mesh, progress,
                       threads)
-    fields = [state.q, state.status, state.k, state.residual_norm, state.step_norm]
-    if out_sharding is not None:
-        q_sharding, lane_sharding = out_sharding
-        return Solution(jax.device_put(fields[0], q_sharding),
-                        *(jax.device_put(f, lane_sharding) for f in fields[1:]))
-    return Solution(*(jax.device_put(f) for f in fields))
+    return [state.q, state.status, state.k, state.residual_norm, state.step_norm]
 
 
 solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.

@@ -10,6 +10,7 @@ it.
 | solver | for | name |
 | --- | --- | --- |
 | `LeastSquares` | non-square systems: least squares or minimum norm (SVD) | "lstsq" |
+| `MinimumNorm` | m <= n, independent rows: minimum norm (normal equations) | "normal" |
 | `Banded` | C_q banded after reordering (chains of bodies), n >= 16 | "band" |
 | `BlockTriangular` | C_q block triangular with small blocks (mechanisms) | "btf" |
 | `SmallDense` | square n <= 4 without such structure | "gauss" |
@@ -29,7 +30,7 @@ import functools
 import jax
 import numpy as np
 
-from .._compile import abstract_key
+from .._compile import abstract_key, per_function
 from ..constraints import Constraints
 from ._band import MIN_N as BAND_MIN_N
 from ._band import Banded
@@ -44,19 +45,25 @@ from ._dense import lu_apply as lu_apply
 from ._dense import lu_factor as lu_factor
 from ._dense import lu_solve as lu_solve
 from ._dense import rcond as rcond
-from ._lstsq import LeastSquares
+from ._lstsq import LeastSquares, MinimumNorm
 from ._ordering import band_order, block_triangular
 from ._pattern import jacobian_pattern, pattern_of_program
 from ._spd import saddle_solve as saddle_solve
 from ._spd import spd_solve as spd_solve
 
 __all__ = ["LINEAR_SOLVERS", "Banded", "BlockTriangular", "DenseLU", "LeastSquares",
-           "Linearization", "SmallDense", "StepSolver", "Structure", "dense_linearization",
+           "Linearization", "MinimumNorm", "SmallDense", "StepSolver", "Structure",
+           "dense_linearization",
            "jacobian_pattern", "lu_apply",
            "lu_factor", "lu_solve", "program", "rcond", "saddle_solve", "select", "spd_solve",
            "structure"]
 
-LINEAR_SOLVERS = ("auto", "lu", "gauss", "band", "btf", "lstsq")
+LINEAR_SOLVERS = ("auto", "lu", "gauss", "band", "btf", "lstsq", "normal")
+
+
+def _identity(cons):
+    """What the caches below are kept by: the user's function, and the Jacobian mode."""
+    return cons.fn, cons.jacobian
 
 
 class Structure:
@@ -88,12 +95,12 @@ def structure(cons: Constraints, q, t, params) -> Structure:
 
 def program(cons: Constraints, q, t, params):
     """The ClosedJaxpr of C at the shapes and dtypes of ``q``, ``t`` and ``params``, traced
-    once per function and shapes: what :func:`select`, :func:`structure` and the names of the
-    stored kernels read."""
+    once per function and shapes: what :func:`select`, :func:`structure` and the kernel's
+    checks read."""
     return _program(cons, *abstract_key((q, t, params)))
 
 
-@functools.lru_cache(maxsize=256)
+@per_function(_identity)
 def _program(cons, tree, avals):
     """The jaxpr of C at these shapes and dtypes: one trace gives m and the pattern."""
     q, t, params = jax.tree_util.tree_unflatten(
@@ -102,7 +109,7 @@ def _program(cons, tree, avals):
     return jax.make_jaxpr(lambda q_, t_, p_: cons._call(q_, t_, p_))(q, t, params)
 
 
-@functools.lru_cache(maxsize=256)
+@per_function(_identity)
 def _structure(cons, tree, avals):
     return Structure(pattern_of_program(_program(cons, tree, avals)))
 
@@ -146,7 +153,8 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
     the band pays, else block steps where the blocks do, else unrolled elimination for n <= 4,
     else :class:`DenseLU`), or a name from :data:`LINEAR_SOLVERS` to ask for one. A structured
     solver asked for where the structure does not allow it (no band, a block above 8, "gauss"
-    for n > 4) gives :class:`DenseLU`. ``per_matrix``: LAPACK one matrix per call (for
+    for n > 4) gives :class:`DenseLU`; "normal" (:class:`MinimumNorm`) for m > n gives
+    :class:`LeastSquares`. ``per_matrix``: LAPACK one matrix per call (for
     sharded CPU runs).
     """
     if linear_solver not in LINEAR_SOLVERS:
@@ -156,15 +164,18 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
     return _select(cons, *abstract_key((q, t, params)), linear_solver, per_matrix)
 
 
-@functools.lru_cache(maxsize=256)
+@per_function(_identity)
 def _select(cons, tree, avals, linear_solver, per_matrix):
     n = avals[0][0][-1]
     m = _program(cons, tree, avals).out_avals[0].shape[0]
     mode = cons._jacobian_mode(m, n)
-    if m != n or linear_solver == "lstsq":
-        if linear_solver not in ("auto", "lstsq"):
+    if linear_solver == "normal" and m <= n:
+        return MinimumNorm(m, n, mode)
+    if m != n or linear_solver in ("lstsq", "normal"):
+        if linear_solver not in ("auto", "lstsq", "normal"):
             raise ValueError(f"linear_solver={linear_solver!r} needs a square system, got "
-                             f"m={m} equations for n={n} coordinates: use 'auto' or 'lstsq'")
+                             f"m={m} equations for n={n} coordinates: use 'auto', 'lstsq' or "
+                             f"'normal'")
         return LeastSquares(m, n, mode)
     if linear_solver != "lu" and n > 0:
         s = _structure(cons, tree, avals)

@@ -9,13 +9,13 @@ over the chunk.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compile import structural_cache
 from ._base import pivot_is_small
 from ._ordering import Band, entries
 from ._sparse import PatternSolver
@@ -38,7 +38,7 @@ class _Layout(NamedTuple):
     position: np.ndarray  # (n,) where each original column sits in the band's order
 
 
-@functools.lru_cache(maxsize=64)
+@structural_cache(64)
 def _layout(band: Band, pattern: tuple, shape: tuple) -> _Layout:
     n, kl, w = band.n, band.kl, band.width
     rows, cols = np.asarray(band.rows), np.asarray(band.cols)

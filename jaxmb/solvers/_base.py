@@ -9,10 +9,6 @@ is hashable, so it is a static argument of the compiled kernels. It does two thi
     forms C_q at every lane of ``q`` (B, n) in the form this solver reads (a dense matrix per
     lane, or C_q's entries on its pattern from compressed jvps), with the two numbers the
     kernel needs of it: ``scale`` = ||C_q||_inf and whether C_q is ``finite``.
-``value_and_linearize(f, q)``
-    C at every lane with :meth:`linearize`'s result, from one evaluation where C_q comes from
-    jvps or vjps of f (their primal output is C): the Newton kernel takes C and C_q at each
-    new iterate together, so that C's functions are evaluated once per pass.
 ``solve(lin, rhs, tol)``
     returns x (B, n) with C_q x = rhs (B, m) and a ``singular`` flag per lane; x is zero where
     singular.
@@ -30,11 +26,10 @@ from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 __all__ = ["Linearization", "StepSolver", "eliminate", "gauss", "max_and_finite",
            "pivot_is_small", "reciprocal",
-           "row_norms", "take"]
+           "row_norms"]
 
 
 class Linearization(NamedTuple):
@@ -61,16 +56,13 @@ class StepSolver(abc.ABC):
     name: ClassVar[str]
     m: int
     n: int
+    # whether its steps call a library (LAPACK) rather than XLA's own code: the host scheduler
+    # then runs one chunk at a time (see jaxmb/newton/_scheduler.py)
+    calls_lapack: ClassVar[bool] = False
 
     @abc.abstractmethod
     def linearize(self, f, q) -> Linearization:
         """C_q of ``f`` (one lane's q (n,) -> C (m,)) at every row of ``q`` (B, n)."""
-
-    def value_and_linearize(self, f, q):
-        """(C (B, m), :meth:`linearize`'s Linearization) at every row of ``q`` (B, n). The
-        default evaluates C on its own; the built-in solvers take it from their jvps or
-        vjps."""
-        return jax.vmap(f)(q), self.linearize(f, q)
 
     @abc.abstractmethod
     def solve(self, lin: Linearization, rhs, tol=None):
@@ -103,12 +95,13 @@ def reciprocal(x):
 
 
 def row_norms(A, axis=-1):
-    """(sum |A|, max |A|) along ``axis``, in one pass (a variadic reduce).
+    """(sum |A|, max |A|) along ``axis``, in one pass (a variadic reduce), as constants for
+    differentiation (equilibration by them changes no solution, so no derivative is lost).
 
     A non-finite entry makes both of its row's values non-finite, so they also tell whether the
     matrix is finite without another pass; a row sum past the largest float is infinite.
     """
-    a = jnp.abs(A)
+    a = jax.lax.stop_gradient(jnp.abs(A))  # norms and scales carry no derivative
     zero = jnp.zeros((), A.dtype)
     return jax.lax.reduce((a, a), (zero, zero),
                           lambda x, y: (x[0] + y[0], jnp.maximum(x[1], y[1])),
@@ -120,6 +113,7 @@ def max_and_finite(a, axis):
     variadic reduce), for ``a >= 0`` (|C|, row sums of |C_q|): a NaN makes the maximum NaN. Over
     no entries, (0, True)."""
     axes = tuple(x % a.ndim for x in (axis if isinstance(axis, tuple) else (axis,)))
+    a = jax.lax.stop_gradient(a)  # a decision and a norm: no derivative
     return jax.lax.reduce((a, jnp.isfinite(a)), (jnp.zeros((), a.dtype), jnp.ones((), bool)),
                           lambda x, y: (jnp.maximum(x[0], y[0]), x[1] & y[1]), axes)
 
@@ -128,40 +122,6 @@ def pivot_is_small(pivot, n):
     """The shared singularity test: a pivot of the equilibrated matrix at most n * eps (a NaN
     pivot counts as small)."""
     return ~(jnp.abs(pivot) > n * jnp.finfo(pivot.dtype).eps)
-
-
-# above this many runs of consecutive indices, take() leaves the gather: the 10-link loop's
-# entries (33 runs) ran about 10 % slower as slices, and with the band solver's other gathers
-# as slices too the loops compiled 4-10 times longer
-TAKE_MAX_RUNS = 16
-
-
-def take(x, index):
-    """``x[index]`` along the first axis, for a static (NumPy) integer ``index`` of any shape.
-
-    Where ``index`` has at most ``TAKE_MAX_RUNS`` runs of consecutive indices, the result is
-    built from one slice of ``x`` per run, concatenated, instead of the gather that fancy
-    indexing lowers to. XLA:CPU fuses slices into what produces and what reads them, and it
-    does not fuse a gather: taking the slider-crank's 23 Jacobian entries from its jvps by a
-    gather made its Newton kernel 1.4x slower where C's transcendental functions are not
-    buffered (see ``newton/_program.py``). The values are the same bits.
-    Raises IndexError for an index outside ``[0, len(x))`` (a gather would clamp it).
-    """
-    index = np.asarray(index, np.int64)
-    flat = index.reshape(-1)
-    if flat.size and (flat.min() < 0 or flat.max() >= x.shape[0]):
-        raise IndexError(f"take: indices must lie in [0, {x.shape[0]}), got "
-                         f"{flat.min()}..{flat.max()}")
-    if not flat.size:
-        return jnp.zeros(index.shape + x.shape[1:], x.dtype)
-    starts = np.flatnonzero(np.diff(flat, prepend=flat[0] - 2) != 1)  # where each run begins
-    if starts.size > TAKE_MAX_RUNS:
-        return x[index]
-    ends = np.append(starts[1:], flat.size)
-    pieces = [jax.lax.slice_in_dim(x, int(flat[a]), int(flat[b - 1]) + 1)
-              for a, b in zip(starts, ends, strict=True)]
-    out = pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces)
-    return out.reshape(index.shape + x.shape[1:])
 
 
 UNROLL_MAX_K = 4  # up to here the list form below; above, gauss on arrays (see eliminate)

@@ -9,10 +9,10 @@ grows with the pattern: blocks of at most 8 and at most 32 coordinates.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax.numpy as jnp
 
+from .._compile import structural_cache
 from ._base import eliminate
 from ._dense import dense_lane_words
 from ._ordering import Blocks, entries
@@ -24,7 +24,7 @@ MAX_BLOCK = 8  # a k x k block is eliminated unrolled: k^3 / 3 vector operations
 MAX_N = 32  # a triangular pattern of 5 entries a row compiled in 5 s at n = 50, 44 s at 200
 
 
-@functools.lru_cache(maxsize=64)
+@structural_cache(64)
 def _positions(pattern, shape):
     """(row, column) -> index of that entry in the layout's entry order."""
     lay = entries(pattern, shape)

@@ -38,17 +38,7 @@ def dense_lane_words(m, n):
 def dense_linearization(f, q, mode):
     """C_q of every lane, (B, m, n), with its norms: a :class:`Linearization` whose data is
     (C_q, row max-norms)."""
-    return _value_and_linearization(f, q, mode)[1]
-
-
-def _value_and_linearization(f, q, mode):
-    """(C (B, m), :func:`dense_linearization`), C from the Jacobian's own evaluation."""
-    def value_twice(x):
-        r = f(x)
-        return r, r
-
-    J, C = jax.vmap(lambda q_: jacobian_of(value_twice, q_, mode, has_aux=True))(q)
-    return C, _linearization(J)
+    return _linearization(jax.vmap(lambda q_: jacobian_of(f, q_, mode))(q))
 
 
 def _linearization(J):
@@ -167,9 +157,6 @@ class DenseSolver(StepSolver):
     def linearize(self, f, q):
         return dense_linearization(f, q, self.mode)
 
-    def value_and_linearize(self, f, q):
-        return _value_and_linearization(f, q, self.mode)
-
     def lane_words(self):
         words = dense_lane_words(self.m, self.n)
         return words, words
@@ -186,6 +173,7 @@ class DenseLU(DenseSolver):
     """
 
     name = "lu"
+    calls_lapack = True
     m: int
     n: int
     mode: str = "fwd"

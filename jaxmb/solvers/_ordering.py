@@ -8,12 +8,13 @@ compiled kernels.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
+
+from .._compile import structural_cache
 
 __all__ = ["Band", "Blocks", "Entries", "band_order", "block_triangular", "colouring",
            "entries"]
@@ -195,7 +196,7 @@ class Entries(NamedTuple):
     by: str
 
 
-@functools.lru_cache(maxsize=128)
+@structural_cache(128)
 def entries(pattern: tuple, shape: tuple, by: str = "columns") -> Entries:
     """The :class:`Entries` of a pattern given as a tuple of (row, col) pairs and its shape."""
     m, n = shape

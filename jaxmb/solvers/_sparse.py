@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._base import Linearization, StepSolver, max_and_finite, reciprocal, row_norms, take
+from ._base import Linearization, StepSolver, max_and_finite, reciprocal, row_norms
 from ._ordering import entries
 
 __all__ = ["PatternSolver"]
@@ -36,10 +36,6 @@ class PatternSolver(StepSolver):
     def linearize(self, f, q):
         """(entries (k, B), their absolute values with a zero appended, row max-norms (m, B))
         as the data, with C_q's norms from the same entries."""
-        return self.value_and_linearize(f, q)[1]
-
-    def value_and_linearize(self, f, q):
-        """C (B, m), the primal output of the jvps (vjps), and :meth:`linearize`."""
         lay = self.layout
         dtype = q.dtype
         if lay.by == "columns":
@@ -48,10 +44,10 @@ class PatternSolver(StepSolver):
             seeds = jnp.asarray(seeds, dtype)
 
             def lane(q_):
-                return jax.vmap(lambda s: jax.jvp(f, (q_,), (s,)), in_axes=1,
-                                out_axes=(None, 1))(seeds)
+                return jax.vmap(lambda s: jax.jvp(f, (q_,), (s,))[1], in_axes=1,
+                                out_axes=1)(seeds)
 
-            C, T = jax.vmap(lane, out_axes=(0, -1))(q)  # (B, m), (m, colours, B)
+            T = jax.vmap(lane, out_axes=-1)(q)  # (m, colours, B)
             at = lay.rows * lay.count + lay.colour[lay.cols]  # entry e at T[row, its colour]
         else:
             seeds = np.zeros((self.m, lay.count))
@@ -59,15 +55,15 @@ class PatternSolver(StepSolver):
             seeds = jnp.asarray(seeds, dtype)
 
             def lane(q_):
-                r, pull = jax.vjp(f, q_)
-                return r, jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
+                pull = jax.vjp(f, q_)[1]
+                return jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
 
-            C, T = jax.vmap(lane, out_axes=(0, -1))(q)  # (B, m), (n, colours, B)
+            T = jax.vmap(lane, out_axes=-1)(q)  # (n, colours, B)
             at = lay.cols * lay.count + lay.colour[lay.rows]  # entry e at T[col, its colour]
-        E = take(T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:]), at)
+        E = T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:])[at]
         absE = jnp.concatenate([jnp.abs(E), jnp.zeros((1,) + E.shape[1:], dtype)])
         row_sum, row_max = row_norms(absE[lay.by_row], axis=1)  # (m, B) each
-        return C, Linearization((E, absE, row_max), *max_and_finite(row_sum, 0))
+        return Linearization((E, absE, row_max), *max_and_finite(row_sum, 0))
 
     def scaled(self, lin):
         """(entries of C_q with rows, then columns, scaled to unit max-norm, zero on

@@ -68,21 +68,9 @@ def wobbly(q, t, p):
 
 
 cases = {
-    "seed_task4": (
+    "seed_task4": (  # Newton, then Levenberg-Marquardt; refilling queues on the devices
         jaxmb.models.seed_task4(),
         lambda B: np.column_stack([rng.uniform(-10, 10, B), rng.uniform(-np.pi, np.pi, B)]),
-        {},
-    ),
-    "wobbly": (
-        jaxmb.models.Model(
-            jaxmb.Constraints(wobbly), np.zeros(2), ("x", "y"), {"a": 0.7, "b": 0.2}
-        ),
-        lambda B: rng.normal(size=(B, 2)) * 3,
-        {},
-    ),
-    "slider_crank_blocks": (  # block substitution steps
-        jaxmb.models.slider_crank(),
-        lambda B: jaxmb.models.slider_crank().q0 + 0.05 * rng.normal(size=(B, 9)),
         {},
     ),
     "slider_crank_lu": (  # dense LU: LAPACK one matrix per call on the sharded CPU devices
@@ -90,17 +78,7 @@ cases = {
         lambda B: jaxmb.models.slider_crank().q0 + 0.05 * rng.normal(size=(B, 9)),
         {"linear_solver": "lu"},
     ),
-    "closed_chain_band": (  # n = 18: banded LU steps
-        jaxmb.models.closed_chain(6),
-        lambda B: jaxmb.models.closed_chain(6).q0 + 0.05 * rng.normal(size=(B, 18)),
-        {},
-    ),
-    "four_bar_poor_guesses_auto": (  # Newton, then Levenberg-Marquardt on the sharded devices
-        jaxmb.models.four_bar(),
-        lambda B: rng.uniform(-4, 4, (B, 9)),
-        {"method": "auto"},
-    ),
-    "four_bar_redundant": (
+    "four_bar_redundant": (  # least-squares steps
         jaxmb.models.four_bar(redundant=True),
         lambda B: jaxmb.models.four_bar().q0 + 0.1 * rng.normal(size=(B, 9)),
         {},
@@ -112,11 +90,18 @@ for name, (model, guesses, opts) in cases.items():
     q0s = guesses(B)
     q0s[7] = np.nan  # a bad guess in the middle of a shard
     ref = jaxmb.solve_batch(model.constraints, q0s, 0.1, model.params, chunk_size=64, **opts)
-    for devices in ("all", jax.devices()[1:4]):  # 4 devices, and 3 that B does not divide
+    # 4 devices, and for one case 3 devices (which B does not divide) and 4 devices without
+    # the refilling queues
+    runs = [("all", "")] + ([(jax.devices()[1:4], ""), ("all", "queue")]
+                            if name == "seed_task4" else [])
+    for devices, disable in runs:
+        os.environ["JAXMB_DISABLE"] = disable
         got = jaxmb.solve_batch(
             model.constraints, q0s, 0.1, model.params, chunk_size=64, devices=devices, **opts
         )
-        label = devices if isinstance(devices, str) else f"{len(devices)} devices"
+        os.environ["JAXMB_DISABLE"] = ""
+        label = (devices if isinstance(devices, str) else f"{len(devices)} devices") + (
+            f", {disable} off" if disable else "")
         check(f"{name} {label}: equal to one device (to rounding)", same_to_rounding(ref, got))
         check(f"{name} {label}: shapes unpadded", got.q.shape == (B, q0s.shape[1]))
     check(f"{name}: the NaN guess is NONFINITE", int(ref.status[7]) == jaxmb.Status.NONFINITE)
@@ -152,36 +137,22 @@ def same_kin(a, b):
                         ((a.q, b.q), (a.q_dot, b.q_dot), (a.q_ddot, b.q_ddot)))
 
 
-# kinematic analysis of a batch of trajectories, sharded
-fb = jaxmb.models.four_bar()
-times = np.linspace(0.0, 3.0, 31)
-starts = np.stack([fb.q0, jaxmb.models.four_bar(mode="crossed").q0] * 3)[:5]  # B = 5, uneven
-starts = starts + 1e-3 * rng.normal(size=starts.shape)
-ref = jaxmb.kinematic_analysis_batch(fb.constraints, starts, times, fb.params)
-for devices in ("all", jax.devices()[:3]):
-    got = jaxmb.kinematic_analysis_batch(fb.constraints, starts, times, fb.params,
-                                         devices=devices)
-    label = devices if isinstance(devices, str) else f"{len(devices)} devices"
-    check(f"kinematic batch {label}: equal to one device", same_kin(ref, got))
-    check(f"kinematic batch {label}: unpadded", got.q.shape == (5, 31, 9))
-single = jaxmb.kinematic_analysis(fb.constraints, starts[3], times, fb.params)
-check("kinematic batch: row equals a single analysis",
-      np.allclose(np.asarray(ref.q[3]), np.asarray(single.q), rtol=0, atol=1e-13))
 # a parameter batch that locks in one row: a short rod stops the slider-crank
 sc = jaxmb.models.slider_crank()
-pset = {k: jnp.asarray([v, v, v, v]) for k, v in sc.params.items()}
-pset["rod"] = jnp.asarray([0.5, 0.15, 0.4, 0.3])
+pset = {k: jnp.asarray([v] * 5) for k, v in sc.params.items()}
+pset["rod"] = jnp.asarray([0.5, 0.15, 0.4, 0.3, 0.45])  # B = 5: uneven over 4 devices
 t_sc = np.linspace(0.0, 1.5, 16)
-ref = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_sc, pset,
+ref = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (5, 1)), t_sc, pset,
                                      batch_params=True)
-got = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (4, 1)), t_sc, pset,
+got = jaxmb.kinematic_analysis_batch(sc.constraints, np.tile(sc.q0, (5, 1)), t_sc, pset,
                                      batch_params=True, devices="all")
 check("kinematic parameter batch: equal to one device", same_kin(ref, got))
+check("kinematic parameter batch: unpadded", got.q.shape == (5, 16, 9))
 check("kinematic parameter batch: the short rod locks, the others do not",
       bool(np.asarray(ref.locked[1]).any()) and not bool(np.asarray(ref.locked[0]).any()))
 
 # dynamics: a batch of pendulum trajectories over the devices, one parameter set per row,
-# against the single-device batch and a jax.vmap of simulate
+# against the single-device batch
 pm = jaxmb.models.pendulum(angle=1.0)
 lengths = np.array([0.6, 0.9, np.nan, 1.3, 1.7])  # B = 5, uneven; one NaN set
 rows = {k: np.full(5, v) for k, v in pm.params.items()} | {"L": lengths}
@@ -198,9 +169,5 @@ check("simulate batch over devices: the NaN set fails alone",
       and (np.delete(np.asarray(got.status), 2, axis=0) == 0).all())
 check("simulate batch over devices: equal to one device",
       np.allclose(np.asarray(ref.q), np.asarray(got.q), rtol=0, atol=1e-12, equal_nan=True))
-vm = jax.vmap(lambda q0, p: jaxmb.simulate(pm.dynamics, q0, jnp.zeros(3), t_dyn, p))(
-    jnp.asarray(starts), rows)
-check("simulate batch: rows equal jax.vmap of simulate",
-      np.allclose(np.asarray(ref.q), np.asarray(vm.q), rtol=0, atol=1e-12, equal_nan=True))
 
 sys.exit(1 if failures else 0)

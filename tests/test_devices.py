@@ -1,0 +1,169 @@
+"""The speed devices change no result: every solve, sweep and simulation gives the same statuses,
+the same iteration counts and the same numbers (to a few units of rounding) with each device
+off (``JAXMB_DISABLE``) as with all of them on."""
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmb
+from jaxmb import Status
+
+
+@jax.jit
+def _inner(x):
+    return jnp.sin(x[0]) * x[1]
+
+
+def _nested(q, t):
+    """cos and sin (in a nested jit) of scalars, exp, atan2, a sqrt of a sum with cos^2 (a
+    function of another), a tanh of a vector and a polynomial row."""
+    a = jnp.sqrt(1.0 + jnp.cos(q[0]) ** 2)
+    return jnp.stack([_inner(q) - 0.2 * t, a * jnp.exp(q[1] * t) - 1.6, jnp.tanh(q) @ q - 0.3,
+                      jnp.atan2(q[0], q[1]) - 0.4, 2.0 * q[0] - q[1] + 0.1 * jnp.sin(2.0)])
+
+
+_UNARY = {"sin": jnp.sin, "cos": jnp.cos, "sinh": jnp.sinh, "cosh": jnp.cosh, "tan": jnp.tan,
+          "tanh": jnp.tanh, "logistic": jax.nn.sigmoid, "exp": jnp.exp, "expm1": jnp.expm1,
+          "log": jnp.log, "log1p": jnp.log1p, "sqrt": jnp.sqrt, "rsqrt": jax.lax.rsqrt,
+          "atan": jnp.arctan, "cbrt": jnp.cbrt, "softplus": jax.nn.softplus,
+          "atan2": lambda x: jnp.arctan2(x, 1.3)}
+
+
+_ROOT = np.linspace(0.3, 0.9, len(_UNARY))  # in every function's domain
+
+
+def _every_function(q, t):
+    """A system with the root q_i = a_i whose Newton steps read each function v_i and its
+    derivative at the iterate: row i is q_i - a_i + 0.1 (v_i(q_i) - v_i(a_i)), and a last row
+    couples the last coordinate to t through all of them."""
+    a = jnp.asarray(_ROOT, q.dtype)
+    rows = [q[i] - a[i] + 0.1 * (v(q[i]) - v(a[i])) for i, v in enumerate(_UNARY.values())]
+    return jnp.stack(rows + [q[-1] - t * sum(v(q[i]) for i, v in enumerate(_UNARY.values()))])
+
+
+def _same(a, b, rtol=1e-13):
+    """Statuses and iteration counts equal; q equal to a few units of rounding."""
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    np.testing.assert_array_equal(np.asarray(a.iterations), np.asarray(b.iterations))
+    np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), rtol=rtol, atol=rtol)
+
+
+def _both(monkeypatch, device, call):
+    monkeypatch.setenv("JAXMB_DISABLE", "")
+    on = call()
+    monkeypatch.setenv("JAXMB_DISABLE", device)
+    off = call()
+    monkeypatch.setenv("JAXMB_DISABLE", "")
+    return on, off
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_buffering_takes_the_same_newton_steps(monkeypatch, dtype, rng):
+    """With C's transcendental functions evaluated once per pass (their derivatives formed
+    from the values kept) Newton takes the steps it takes without, for every function the
+    buffering has a derivative rule for and for some it has none, in float64 and float32."""
+    rtol = 1e-13 if dtype == np.float64 else 1e-5
+    n = len(_UNARY) + 1
+    root = np.append(_ROOT, 0.5 * sum(float(v(jnp.asarray(a))) for a, v in zip(
+        _ROOT, _UNARY.values(), strict=True)))
+    q0s = (root + rng.uniform(-0.2, 0.2, (200, n))).astype(dtype)
+    q0s[5] = np.nan
+    on, off = _both(monkeypatch, "buffering", lambda: jaxmb.solve_batch(
+        _every_function, q0s, 0.5, method="newton", threads=1))
+    _same(on, off, rtol)
+    ok = np.asarray(on.status) == Status.CONVERGED
+    assert ok.mean() > 0.9 and int(on.status[5]) == Status.NONFINITE
+    np.testing.assert_allclose(np.asarray(on.q)[ok], np.broadcast_to(root, (ok.sum(), n)),
+                               rtol=10 * rtol, atol=10 * rtol)
+
+
+def test_buffering_with_nested_jits_and_vector_functions(monkeypatch, rng):
+    q0s = np.array([0.9, 0.3]) + 0.3 * rng.normal(size=(300, 2))
+    fn = jaxmb.Constraints(lambda q, t: _nested(q, t)[jnp.array([0, 3])])
+    on, off = _both(monkeypatch, "buffering",
+                    lambda: jaxmb.solve_batch(fn, q0s, 0.5, method="auto", threads=1))
+    _same(on, off)
+    # the full, non-square system: least-squares steps
+    on, off = _both(monkeypatch, "buffering",
+                    lambda: jaxmb.solve_batch(_nested, q0s, 0.5, method="newton", threads=1))
+    _same(on, off)
+
+
+def test_every_device_off_gives_the_same_batches(monkeypatch, rng):
+    """Seed task 4 (tan; Newton, then Levenberg-Marquardt for the guesses in trouble) and the
+    slider-crank (sin and cos; block steps), with damping too, with every device off at once
+    (buffering alone is checked above, threads below, the queue over forced devices in
+    tests/scripts/sharded_solves.py)."""
+    m = jaxmb.models.seed_task4()
+    s = jaxmb.models.slider_crank()
+    cases = [(m.constraints, np.column_stack([rng.uniform(-10, 10, 1500),
+                                              rng.uniform(-np.pi, np.pi, 1500)]), m.params),
+             (s.constraints, s.q0 + 0.3 * rng.normal(size=(600, s.q0.size)), s.params)]
+    for cons, q0s, params in cases:
+        for method, damped in (("auto", False), ("newton", True)):
+            on, off = _both(monkeypatch, "all", lambda c=cons, q=q0s, p=params, m=method,
+                            d=damped: jaxmb.solve_batch(c, q, 0.0, p, method=m, damped=d,
+                                                        chunk_size=256))
+            _same(on, off)
+            assert np.mean(np.asarray(on.status) == Status.CONVERGED) > 0.5
+
+
+def test_every_device_off_gives_the_same_sweeps_and_simulations(monkeypatch):
+    sc = jaxmb.models.slider_crank()
+    times = np.linspace(0.0, 2.0, 41)
+    on, off = _both(monkeypatch, "all", lambda: jaxmb.kinematic_analysis(
+        sc.constraints, sc.q0, times, sc.params))
+    np.testing.assert_array_equal(np.asarray(on.status), np.asarray(off.status))
+    np.testing.assert_array_equal(np.asarray(on.iterations), np.asarray(off.iterations))
+    for a, b in ((on.q, off.q), (on.q_dot, off.q_dot), (on.q_ddot, off.q_ddot)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    p = jaxmb.models.pendulum()
+    t = np.linspace(0.0, 1.0, 11)
+    on, off = _both(monkeypatch, "all", lambda: jaxmb.simulate(p.dynamics, p.q0, p.q_dot0, t,
+                                                               p.params))
+    np.testing.assert_array_equal(np.asarray(on.status), np.asarray(off.status))
+    assert int(on.steps) == int(off.steps) and int(on.rejected) == int(off.rejected)
+    np.testing.assert_allclose(np.asarray(on.q), np.asarray(off.q), rtol=1e-11, atol=1e-12)
+
+
+def test_chunks_on_threads_give_the_same_bits(rng, caplog):
+    """Chunks run on several host threads at once give every field bit for bit as one chunk
+    at a time does (each guess takes the same steps whichever chunk runs it), for the block
+    step solver and for dense LU steps (which call LAPACK, so they run one chunk at a time
+    whatever threads asks for, and say so: concurrent batched LAPACK calls can deadlock)."""
+    m = jaxmb.models.seed_task4()
+    q0s = np.column_stack([rng.uniform(-10, 10, 2000), rng.uniform(-np.pi, np.pi, 2000)])
+    q0s[3] = [np.nan, 0.5]
+    s = jaxmb.models.slider_crank()
+    q1s = s.q0 + 0.3 * rng.normal(size=(700, s.q0.size))
+    A = rng.normal(size=(6, 6)) + 6 * np.eye(6)
+
+    def dense(q, t):
+        return jnp.asarray(A) @ q + 0.1 * jnp.sin(q) - 1.0
+
+    def inverse(q, t):  # a C that calls LAPACK itself
+        M = jnp.array([[2.0 + q[1] ** 2, 0.0], [0.0, 1.0]])
+        return jnp.linalg.solve(M, q) - jnp.array([0.25, 0.5])
+
+    cases = [(m.constraints, q0s, m.params, "auto"), (s.constraints, q1s, s.params, "auto"),
+             (dense, rng.normal(size=(300, 6)), None, "lu"),
+             (inverse, rng.normal(size=(300, 2)), None, "auto")]
+    for (cons, q, params, solver), concurrent in zip(cases, (True, True, False, False),
+                                                     strict=True):
+        one = jaxmb.solve_batch(cons, q, 0.0, params, chunk_size=64, threads=1,
+                                linear_solver=solver)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="jaxmb"):
+            many = jaxmb.solve_batch(cons, q, 0.0, params, chunk_size=64, threads=3,
+                                     linear_solver=solver)
+        alone = [r for r in caplog.records if "one at a time" in r.getMessage()]
+        assert bool(alone) != concurrent, [r.getMessage() for r in alone]
+        for a, b in zip(one, many, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert np.mean(np.asarray(many.status) == Status.CONVERGED) > 0.9
+        if q is q0s:
+            assert int(many.status[3]) == Status.NONFINITE
