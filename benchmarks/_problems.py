@@ -144,7 +144,7 @@ def _noisy(model, sigma):
 
 def problems(pkg=jaxmb):
     """The problems by key, their models built by ``pkg`` (jaxmb, or a copy of another revision
-    of it: benchmarks/ab_kernel.py)."""
+    of it: benchmarks/ab_solve.py)."""
     sc = pkg.models.slider_crank()
     ch10 = pkg.models.closed_chain(10)
     ch30 = pkg.models.closed_chain(30)

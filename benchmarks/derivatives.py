@@ -257,15 +257,13 @@ def bench_size(peers, b, n, m, jparams, args, rng):
         "jaxmb_soa_s": lambda: f_cols(qj_cols, qdj_cols, tj, jparams).block_until_ready(),
         "sympy_s": lambda: sym(q_cols, qd_cols, t),
     }
-    # the tuning happens in the first call (compiles and times each variant): untimed
+    # the first call compiles: untimed
     f_batched, f_batched_cols = peers["batched"], peers["batched_soa"]
     start = time.perf_counter()
     row["max_rel_diff_batched"] = _rel_diff(f_batched(qj, qdj, tj, jparams), g_ref)
     row["batched_first_call_s"] = time.perf_counter() - start
     row["max_rel_diff_batched_soa"] = _rel_diff(
         np.asarray(f_batched_cols(qj_cols, qdj_cols, tj, jparams)).T, g_ref)
-    row["batched_choice"] = f_batched.choices[next(reversed(f_batched.choices))]
-    row["batched_soa_choice"] = f_batched_cols.choices[next(reversed(f_batched_cols.choices))]
     runs["batched_s"] = lambda: f_batched(qj, qdj, tj, jparams).block_until_ready()
     runs["batched_soa_s"] = lambda: f_batched_cols(qj_cols, qdj_cols, tj,
                                                    jparams).block_until_ready()
@@ -308,7 +306,7 @@ def _header():
     return (f"{'mechanism':<13} {'n':>3} {'batch':>7} | {'(B,n)':>8} {'(n,B)':>8} "
             f"{'jit(B,n)':>8} {'jit(n,B)':>8} {'sympy':>8} {'hessian':>10} | "
             f"{'sympy/jaxmb':>11} {'sympy/jit':>9} {'hessian/jaxmb':>13} | "
-            f"{'variants':<16} {'compile':>7} {'tuning':>7} {'max rel diff':>12}")
+            f"{'compile':>7} {'first':>7} {'max rel diff':>12}")
 
 
 def _ns(seconds, batch):
@@ -324,24 +322,21 @@ def _print_row(r):
     star = "*" if r["hessian_timed_states"] < b else " "
     diff = max(r["max_rel_diff_sympy"], r["max_rel_diff_hessian"], r["max_rel_diff_soa"],
                r["max_rel_diff_batched"], r["max_rel_diff_batched_soa"])
-    short = {"default": "default", "legacy emitters": "legacy"}
-    variants = f"{short.get(r['batched_choice'], '?')}/{short.get(r['batched_soa_choice'], '?')}"
     print(f"{r['mechanism']:<13} {r['n']:>3} {b:>7.0e} | {_ns(r['batched_s'], b)} "
           f"{_ns(r['batched_soa_s'], b)} {_ns(r['jaxmb_s'], b)} {_ns(r['jaxmb_soa_s'], b)} "
           f"{_ns(r['sympy_s'], b)} {1e9 * r['hessian_s'] / b:9.1f}{star} | "
           f"{r['sympy_s'] / best:10.2f}x {r['sympy_s'] / jit_best:8.2f}x "
-          f"{r['hessian_s'] / best:12.1f}x | {variants:<16} {r['jaxmb_compile_s']:6.2f}s "
+          f"{r['hessian_s'] / best:12.1f}x | {r['jaxmb_compile_s']:6.2f}s "
           f"{r['batched_first_call_s']:6.2f}s {diff:12.1e}", flush=True)
 
 
 _NOTES = """\
 (B,n) and (n,B): jaxmb's Constraints(fn).batched("acceleration_rhs") on states as rows and
-(batch_axis=-1) as columns, the layout the sympy peer gets; its first call (untimed) times
-XLA:CPU's default and older loop emitters on the batch and keeps the faster, shown as
-"variants" (rows/columns). jit(B,n) and jit(n,B): jax.jit(jax.vmap(cons.acceleration_rhs)) as
-a user would write it. sympy/jaxmb and hessian/jaxmb are against the faster batched layout,
-sympy/jit against the faster jit layout; "compile" is jit(B,n)'s, "tuning" the first call of
-the batched (B,n) term (two compiles and the timing runs). hessian: jax.hessian
+(batch_axis=-1) as columns, the layout the sympy peer gets. jit(B,n) and jit(n,B):
+jax.jit(jax.vmap(cons.acceleration_rhs)) as a user would write it (the batched term is that,
+compiled by jaxmb). sympy/jaxmb and hessian/jaxmb are against the faster batched layout,
+sympy/jit against the faster jit layout; "compile" is jit(B,n)'s, "first" the first call of
+the batched (B,n) term (its compile). hessian: jax.hessian
 materialised per state, in chunks of at most --hessian-mem-gb; * = timed on the first
 --hessian-max-states states only and scaled to the batch (its chunks are independent, so the
 time is linear in the number of states). max rel diff: largest difference of any peer from

@@ -8,8 +8,11 @@ Peers, all held to the same stopping rule (max|C| <= 1e-10) and at most 50 itera
   optx      optimistix.root_find(optimistix.Newton) under jax.vmap and jax.jit.
   naive     jax.vmap of a lax.while_loop with jax.jacfwd and jnp.linalg.solve.
   numba     the code an expert writes when speed is all that matters: one Newton loop per
-            guess with a hand-derived Jacobian and a hand-written LU, compiled by numba and run
-            over the cores with numba.prange (benchmarks/_numba_peer.py; task 4, the
+            guess that stops when it converges, with a hand-derived Jacobian and the step
+            solved the way its structure allows, by hand (task 4's Jacobian is diagonal, the
+            slider-crank's block triangular, the loop's a chain closed by one 2x2 system),
+            no allocation inside the loop, compiled by numba and run over the cores with
+            numba.prange over the guesses (benchmarks/_numba_peer.py; task 4, the
             slider-crank and the 10-link loop; skipped, with a note, when numba is missing).
   jaxmb     jaxmb.solve_batch on one device, its chunks on one host thread per core.
   jaxmb_1   the same with threads=1: one chunk at a time (XLA:CPU then keeps about one core

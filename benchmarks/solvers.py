@@ -37,7 +37,6 @@ def main(argv=None):
     from _problems import problems
 
     from jaxmb import solvers
-    from jaxmb._compile import kernel_jit
 
     def best(fn, *a):
         jax.block_until_ready(fn(*a))
@@ -71,8 +70,8 @@ def main(argv=None):
             r = jax.vmap(f)(q)
             ref = None
             for name, solver in built.items():
-                lin_fn = kernel_jit()(lambda q_, s=solver: s.linearize(f, q_))
-                step_fn = kernel_jit()(lambda lin, b, s=solver: s.solve(lin, b))
+                lin_fn = jax.jit(lambda q_, s=solver: s.linearize(f, q_))
+                step_fn = jax.jit(lambda lin, b, s=solver: s.solve(lin, b))
                 lin = lin_fn(q)
                 dq, singular = step_fn(lin, -r)
                 if ref is None:
