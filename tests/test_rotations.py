@@ -581,10 +581,10 @@ def _inputs(kinds, batch, dtype, rng):
         n = int(np.prod(batch))
         if kind == "angles" or kind == "vec3":
             x = rng.uniform(-np.pi, np.pi, (n, 3))
-        elif kind == "matrix":
-            x = uniform_rotations(rng, n).as_matrix()
+        elif kind == "matrix":  # an empty batch is for shapes only (older scipy makes none)
+            x = uniform_rotations(rng, n).as_matrix() if n else np.zeros((0, 3, 3))
         elif kind == "quat":
-            x = quats(uniform_rotations(rng, n))
+            x = quats(uniform_rotations(rng, n)) if n else np.zeros((0, 4))
         elif kind == "vec4":
             x = rng.normal(size=(n, 4))
         elif kind == "scalar":
