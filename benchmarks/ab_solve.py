@@ -15,6 +15,7 @@ Usage:
   python benchmarks/ab_solve.py --against HEAD~1
   python benchmarks/ab_solve.py --against main --problems slider_crank --rounds 30
   python benchmarks/ab_solve.py --against a30801f --threads 1
+  python benchmarks/ab_solve.py --against a30801f --devices 4   # over 4 forced CPU devices
 
 On Linux the script runs itself again with glibc's malloc told to keep freed memory
 (GLIBC_TUNABLES mmap_threshold and trim_threshold at 1 and 4 GiB): two programs taking turns
@@ -51,7 +52,12 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--batch", type=int, default=None, help="one batch size for every problem")
     ap.add_argument("--threads", type=int, default=None, help="solve_batch's threads")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="solve_batch(devices='all') over this many forced CPU devices")
     args = ap.parse_args(argv)
+    if args.devices:
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+        os.environ["JAX_PLATFORMS"] = "cpu"
 
     import jax
 
@@ -82,7 +88,8 @@ def main(argv=None):
             def call(side, probs=probs, q0s=q0s):
                 prob, pkg = probs[side], packages[side]
                 sol = pkg.solve_batch(prob.model.constraints, q0s, prob.t, prob.model.params,
-                                      atol=1e-10, rtol=0.0, max_iter=50, threads=args.threads)
+                                      atol=1e-10, rtol=0.0, max_iter=50, threads=args.threads,
+                                      devices="all" if args.devices else None)
                 return jax.block_until_ready((sol.q, sol.status, sol.iterations))
 
             outs = {side: call(side) for side in packages}

@@ -89,7 +89,7 @@ def _agreement(a, b):
         return "bits"
     ok = np.isfinite(qa) & np.isfinite(qb)
     ulps = np.abs(qa - qb)[ok] / (np.finfo(qa.dtype).eps * np.maximum(1.0, np.abs(qa[ok])))
-    return f"q to {float(ulps.max()):.0f} ulp"
+    return f"q to {float(ulps.max()):.2g} ulp"
 
 
 def _child(args):
