@@ -187,7 +187,8 @@ def clear_caches() -> None:
     for instance in a long process that makes many constraint functions, or after changing a
     function's code in place (a notebook cell run again with the same function object). It
     calls ``jax.clear_caches()``, so your own jitted functions compile again at their next
-    call.
+    call. With jax 0.8 the functions themselves stay referenced until the process ends: its
+    C++ jit cache keeps the static arguments of every call.
     """
     for k in _KERNELS:
         k.clear_cache()

@@ -70,8 +70,8 @@ def test_the_command_keeps_compiled_programs_on_disk(tmp_path):
 
 
 @pytest.mark.xfail(jax.__version_info__ < (0, 10), strict=False,
-                   reason="on jax 0.8 the function stays referenced after clear_caches(); "
-                          "which cache holds it is not yet known")
+                   reason="jax 0.8's C++ jit cache keeps a jit's static arguments (here the "
+                          "Constraints that wraps the function) after clear_cache()")
 def test_clear_caches_lets_go_of_a_constraint_function():
     """What jaxmb derived from a function (its program, pattern, step solver, compiled
     kernels) is released by clear_caches, and the function with it; solving again after it

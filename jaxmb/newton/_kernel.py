@@ -27,7 +27,7 @@ from .. import solvers
 from ..solvers import StepSolver
 from ..solvers._base import max_and_finite
 from ._lm import init_lm, lm_pass
-from ._program import buffered, flatten, replay
+from ._program import buffered, buffers, flatten, replay
 from ._types import HANDOFF, RUNNING, Status, default_tolerances, first_true
 
 __all__ = ["DEFAULT_MAX_ITER", "METHODS", "NEWTON_PASSES", "STALL", "Options", "State",
@@ -162,6 +162,16 @@ def _residuals(f, q):
     return jax.vmap(lambda x: _residual(f, x))(q)
 
 
+def _evaluated(f, solver: StepSolver, joint: bool, q):
+    """(C at every lane of ``q``, its max-norms, whether finite, and C_q there or None): what
+    a pass carries. With ``joint`` (see :func:`_lane_functions`) C and C_q come from one
+    evaluation, and the next Newton pass reads that C_q; otherwise the pass forms its own."""
+    if not joint:
+        return (*_residuals(f, q), None)
+    r, lin = solver.value_and_linearize(f, q)
+    return (*jax.vmap(_described)(r), lin)
+
+
 class Watch(NamedTuple):
     """Per-lane carry of Newton passes that may hand a lane over (``"handoff"``): the
     smallest max|C| so far and the passes since it last improved."""
@@ -242,14 +252,16 @@ def _lane_apply(st: State, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, d: D
         d.stepped | r_finite
 
 
-def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
-    """A Newton pass of every lane of ``st`` from C at its q: the new state, and C (its
-    max-norms, finiteness) at the lanes' new q."""
-    lin = solver.linearize(f, st.q)
+def _newton_pass(f, solver, opts, joint, st, r, rnorm, r_finite, lin, tolerance):
+    """A Newton pass of every lane of ``st`` from C and C_q (``lin``; None: formed here) at its
+    q: the new state, and C (its max-norms, finiteness) and, with ``joint``, C_q at the lanes'
+    new q (that of the trial point for every lane: a lane still running has taken its step, and
+    a finished one never reads C_q again)."""
+    lin = solver.linearize(f, st.q) if lin is None else lin
     tol = jax.vmap(tolerance)(lin.scale, st.q)
     dq, singular = solver.solve(lin, -r, tol)
     q_new = jax.vmap(lambda *a: _lane_step(f, opts, *a))(st.q, r, dq)
-    r_new, rnorm_new, r_new_finite = _residuals(f, q_new)
+    r_new, rnorm_new, r_new_finite, lin_new = _evaluated(f, solver, joint, q_new)
 
     # the decision feeds every field's update: computed once, as buffers
     def decide(a):
@@ -257,17 +269,24 @@ def _newton_pass(f, solver, opts, st, r, rnorm, r_finite, tolerance):
 
     args = (st, rnorm, r_finite, tol, singular, lin.finite, q_new, rnorm_new, r_new_finite)
     decision = buffered(decide, args, rnorm) if opts.buffered else decide(args)
-    return jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new, decision)
+    return (*jax.vmap(_lane_apply)(st, r, rnorm, r_finite, dq, q_new, r_new, rnorm_new,
+                                   decision), lin_new)
 
 
-def _lane_functions(cons, opts: Options, t, params, atol, rtol):
-    """C of one lane at the guesses' dtype, and the tolerance of a lane.
+def _lane_functions(cons, opts: Options, t, params, atol, rtol, q):
+    """C of one lane at the guesses' dtype, the tolerance of a lane, and whether Newton passes
+    take C and C_q at each trial point from one evaluation (``q``: the lanes' guesses).
 
     With the speed device ``buffering`` (``opts.buffered``) and a traced t, C is replayed from
     its jaxpr with its transcendental functions of scalars evaluated in conditionals
     (``_program``), so that XLA does not recompute them in every fusion that reads them; C is
     traced from Python once per lane shape and dtype, and every further use (the residual, the
     linearization's jvps, the trial point) replays that jaxpr. Otherwise it is the user's C.
+    Where the replay buffers some function, Newton passes also take C and C_q at the trial
+    point from one evaluation (``joint``, part of the same device): C then costs about what
+    its functions cost, and the linearization evaluates them anyway. Elsewhere evaluating C_q
+    at the trial point costs more than the residual it saves (a call also forms C_q at its
+    last iterate, which the lanes finishing there never use).
     """
     def tolerance(scale, q):
         return _tolerance(atol, rtol, scale, q)
@@ -277,7 +296,7 @@ def _lane_functions(cons, opts: Options, t, params, atol, rtol):
         def plain(q):
             return cons._call(q, t, params).astype(q.dtype)
 
-        return plain, tolerance
+        return plain, tolerance, False
     cache = {}
 
     def f(q):
@@ -288,7 +307,9 @@ def _lane_functions(cons, opts: Options, t, params, atol, rtol):
         r = replay(cache[key], [q, *leaves], t)[0]
         return r.astype(q.dtype)  # the guesses' dtype: float64 params must not promote C
 
-    return f, tolerance
+    lane = jax.ShapeDtypeStruct(q.shape[1:], q.dtype)
+    joint = opts.method != "lm" and buffers(flatten(solvers.program(cons, lane, t, params)))
+    return f, tolerance, joint
 
 
 def _where_lanes(mask, new, old):
@@ -298,41 +319,43 @@ def _where_lanes(mask, new, old):
 
 
 def _count(mask):
-    """The number of true lanes of ``mask``."""
-    return jnp.sum(mask, dtype=jnp.int32)
+    """The number of true lanes of ``mask``, summed in float32 (exact below 2**24 lanes):
+    XLA:CPU splits an integer sum over a chunk into a tree of three reductions, where a float
+    sum is one."""
+    return jnp.sum(mask, dtype=jnp.float32).astype(jnp.int32)
 
 
 def _running(status):
     return _count(status == RUNNING)
 
 
-def _pass(f, solver, opts, tolerance, carry):
-    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite); finished
-    lanes are carried unchanged."""
-    st, r, rnorm, r_finite = carry
+def _pass(f, solver, opts, tolerance, joint, carry):
+    """One pass of every running lane of ``carry`` = (state, C, max|C|, C finite, C_q or None:
+    see :func:`_evaluated`); finished lanes are carried unchanged."""
+    st, r, rnorm, r_finite, lin = carry
     active = st.status == RUNNING
     carry = (st, jnp.where(r_finite[:, None], r, 0.0), rnorm, r_finite)
     if opts.method == "lm":
         new = lm_pass(f, solver.mode, opts, *carry, tolerance)
-        return _where_lanes(active, new, (st, r, rnorm, r_finite))
+        return (*_where_lanes(active, new, (st, r, rnorm, r_finite)), None)
     # a Newton pass leaves a finished lane as it is by itself (no second masking), except the
     # residual, zeroed above where not finite
-    new, r2, rn2, rf2 = _newton_pass(f, solver, opts, *carry, tolerance)
-    return new, jnp.where(active[:, None], r2, r), rn2, rf2
+    new, r2, rn2, rf2, lin2 = _newton_pass(f, solver, opts, joint, *carry, lin, tolerance)
+    return new, jnp.where(active[:, None], r2, r), rn2, rf2, lin2
 
 
 def run_lanes(cons, solver: StepSolver, opts: Options, state: State, t, params, atol, rtol,
               exit_active):
     """Advance the lanes of ``state`` until none is running, or until at most ``exit_active``
     are (then the caller repacks the running ones into fewer lanes)."""
-    f, tolerance = _lane_functions(cons, opts, t, params, atol, rtol)
+    f, tolerance, joint = _lane_functions(cons, opts, t, params, atol, rtol, state.q)
 
     def cond(carry):
         count = _running(carry[0].status)
         return (count > 0) & (count > exit_active)
 
-    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, c),
-                              (state, *_residuals(f, state.q)))[0]
+    return jax.lax.while_loop(cond, lambda c: _pass(f, solver, opts, tolerance, joint, c),
+                              (state, *_evaluated(f, solver, joint, state.q)))[0]
 
 
 _RESULT_FIELDS = ("q", "k", "status", "residual_norm", "step_norm")
@@ -350,7 +373,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
     One call serves many chunks' worth of guesses: no host round trip between them, and no
     lane waits for a chunk's slowest guess while the queue has work.
     """
-    f, tolerance = _lane_functions(cons, opts, t, params, atol, rtol)
+    f, tolerance, _ = _lane_functions(cons, opts, t, params, atol, rtol, queue.q)
     S = queue.q.shape[0]
     count = jnp.minimum(jnp.asarray(count, jnp.int32), S)
 
@@ -391,7 +414,7 @@ def run_queue(cons, solver: StepSolver, opts: Options, queue: State, count, t, p
         c = jax.lax.cond((nxt < count) & ((n_finished >= refill_at) | idle), refill,
                          lambda c: c, c)
         lanes_c, slot, nxt, queue = c
-        return _pass(f, solver, opts, tolerance, lanes_c), slot, nxt, queue
+        return _pass(f, solver, opts, tolerance, False, (*lanes_c, None))[:4], slot, nxt, queue
 
     slot = jnp.arange(lanes, dtype=jnp.int32)
     first = jax.tree_util.tree_map(lambda a: a[:lanes], queue)

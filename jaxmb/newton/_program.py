@@ -35,7 +35,7 @@ from jax import lax
 
 from .._jaxpr import bind
 
-__all__ = ["TRANSCENDENTAL", "buffered", "flatten", "replay"]
+__all__ = ["TRANSCENDENTAL", "buffered", "buffers", "flatten", "replay"]
 
 TRANSCENDENTAL = frozenset({
     "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "asinh",
@@ -92,6 +92,11 @@ def _kept(eqn):
     about one entry per element, and keeping its tangents would cost more than it saves."""
     return eqn.primitive.name in TRANSCENDENTAL and all(
         v.aval.size == 1 for v in eqn.outvars)
+
+
+def buffers(closed) -> bool:
+    """Whether :func:`replay` of ``closed`` (flattened) evaluates any function buffered."""
+    return any(_kept(eqn) for eqn in closed.jaxpr.eqns)
 
 
 def _stages(jaxpr):

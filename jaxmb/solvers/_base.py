@@ -64,6 +64,11 @@ class StepSolver(abc.ABC):
     def linearize(self, f, q) -> Linearization:
         """C_q of ``f`` (one lane's q (n,) -> C (m,)) at every row of ``q`` (B, n)."""
 
+    def value_and_linearize(self, f, q):
+        """(C (B, m), :meth:`linearize`'s Linearization) at every row of ``q`` (B, n). This
+        default evaluates C on its own; the pattern solvers take it from their jvps (vjps)."""
+        return jax.vmap(f)(q), self.linearize(f, q)
+
     @abc.abstractmethod
     def solve(self, lin: Linearization, rhs, tol=None):
         """(x, singular): x (B, n) with C_q x = rhs (B, m), zero where singular (B,).

@@ -36,6 +36,10 @@ class PatternSolver(StepSolver):
     def linearize(self, f, q):
         """(entries (k, B), their absolute values with a zero appended, row max-norms (m, B))
         as the data, with C_q's norms from the same entries."""
+        return self.value_and_linearize(f, q)[1]
+
+    def value_and_linearize(self, f, q):
+        """C (B, m), the primal output of the jvps (vjps), and :meth:`linearize`."""
         lay = self.layout
         dtype = q.dtype
         if lay.by == "columns":
@@ -44,10 +48,10 @@ class PatternSolver(StepSolver):
             seeds = jnp.asarray(seeds, dtype)
 
             def lane(q_):
-                return jax.vmap(lambda s: jax.jvp(f, (q_,), (s,))[1], in_axes=1,
-                                out_axes=1)(seeds)
+                return jax.vmap(lambda s: jax.jvp(f, (q_,), (s,)), in_axes=1,
+                                out_axes=(None, 1))(seeds)
 
-            T = jax.vmap(lane, out_axes=-1)(q)  # (m, colours, B)
+            C, T = jax.vmap(lane, out_axes=(0, -1))(q)  # (B, m), (m, colours, B)
             at = lay.rows * lay.count + lay.colour[lay.cols]  # entry e at T[row, its colour]
         else:
             seeds = np.zeros((self.m, lay.count))
@@ -55,15 +59,15 @@ class PatternSolver(StepSolver):
             seeds = jnp.asarray(seeds, dtype)
 
             def lane(q_):
-                pull = jax.vjp(f, q_)[1]
-                return jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
+                r, pull = jax.vjp(f, q_)
+                return r, jax.vmap(lambda s: pull(s)[0], in_axes=1, out_axes=1)(seeds)
 
-            T = jax.vmap(lane, out_axes=-1)(q)  # (n, colours, B)
+            C, T = jax.vmap(lane, out_axes=(0, -1))(q)  # (B, m), (n, colours, B)
             at = lay.cols * lay.count + lay.colour[lay.rows]  # entry e at T[col, its colour]
         E = T.reshape((T.shape[0] * T.shape[1],) + T.shape[2:])[at]
         absE = jnp.concatenate([jnp.abs(E), jnp.zeros((1,) + E.shape[1:], dtype)])
         row_sum, row_max = row_norms(absE[lay.by_row], axis=1)  # (m, B) each
-        return Linearization((E, absE, row_max), *max_and_finite(row_sum, 0))
+        return C, Linearization((E, absE, row_max), *max_and_finite(row_sum, 0))
 
     def scaled(self, lin):
         """(entries of C_q with rows, then columns, scaled to unit max-norm, zero on
