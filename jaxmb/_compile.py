@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from . import _speed
-from ._validation import is_traced
+from ._validation import is_traced, staging
 
 __all__ = ["abstract_key", "clear_caches", "compile_options", "default_cache_directory",
            "enable_compilation_cache", "kernel", "per_function"]
@@ -93,8 +93,10 @@ class _Kernel:
             return jitted(*args, **kwargs)
         except ValueError:
             # JAX refuses compiler options on a jit nested in a user's trace (concrete
-            # arguments under a user's jit); the plain jit inlines there. Any other ValueError
-            # (one raised while tracing the user's function) is raised again by the plain call.
+            # arguments under a user's jit), where the plain jit inlines; checked only here,
+            # since telling a trace apart costs every call otherwise
+            if not staging():
+                raise
             logger.debug("jaxmb: %s called inside a transformation, compiled without options",
                          self.__name__)
             return self._plain(*args, **kwargs)

@@ -299,16 +299,18 @@ def _lane_functions(cons, opts: Options, t, params, atol, rtol, q):
         return plain, tolerance, False
     cache = {}
 
-    def f(q):
-        key = (q.shape, q.dtype)
+    def program(shape, dtype):
+        key = (tuple(shape), dtype)
         if key not in cache:
-            lane = jax.ShapeDtypeStruct(q.shape, q.dtype)
+            lane = jax.ShapeDtypeStruct(shape, dtype)
             cache[key] = flatten(solvers.program(cons, lane, t, params))
-        r = replay(cache[key], [q, *leaves], t)[0]
+        return cache[key]
+
+    def f(q):
+        r = replay(program(q.shape, q.dtype), [q, *leaves], t)[0]
         return r.astype(q.dtype)  # the guesses' dtype: float64 params must not promote C
 
-    lane = jax.ShapeDtypeStruct(q.shape[1:], q.dtype)
-    joint = opts.method != "lm" and buffers(flatten(solvers.program(cons, lane, t, params)))
+    joint = opts.method != "lm" and buffers(program(q.shape[1:], q.dtype))
     return f, tolerance, joint
 
 

@@ -103,17 +103,16 @@ def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None,
           max_iter: int | None = None, method: str = "auto", damped: bool = False,
           linear_solver: str = "auto") -> Solution:
     q0 = coordinates(q0, "q0")
+    cons = as_constraints(fn_or_cons)
+    opts = options(atol, rtol, max_iter, damped, method)
+    t = time_scalar(t, q0.dtype)
     if is_traced(q0, t, params) or staging():
-        cons = as_constraints(fn_or_cons)
-        t = time_scalar(t, q0.dtype)
-        opts = options(atol, rtol, max_iter, damped, method)
-        solver = solvers.select(cons, q0, t, params, linear_solver)
-        sol = _batch_jit(cons, solver, opts, q0[None], t, params, atol, rtol)
+        sol = _traced_solve(cons, opts, q0[None], t, params, atol, rtol, linear_solver)
         return jax.tree_util.tree_map(lambda a: a[0], sol)
     # one guess is a batch of one, through the host's chunk loop (a later phase compiles only
     # when the guess reaches it)
-    fields = _host_solve(fn_or_cons, np.asarray(q0)[None], t, params, atol, rtol, max_iter,
-                         method, damped, linear_solver, 1, None, False, None, None)
+    fields = _host_solve(cons, opts, np.asarray(q0)[None], t, params, atol, rtol,
+                         linear_solver, 1, None, False, None, None)
     return Solution(*(jax.device_put(f[0]) for f in fields))
 
 
@@ -146,15 +145,10 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     q0s = batch_of_coordinates(q0s)
     opts = options(atol, rtol, max_iter, damped, method)
     t = time_scalar(t, q0s.dtype)
-    n = q0s.shape[1]
     if is_traced(q0s, t, params) or staging():
-        # inside a user's jit or grad: one traced loop over all guesses (every guess then
-        # runs as long as the slowest), differentiable
-        solver = solvers.select(cons, jax.ShapeDtypeStruct((n,), q0s.dtype), t, params,
-                                linear_solver)
-        return _batch_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
-    fields = _host_solve(cons, q0s, t, params, atol, rtol, max_iter, method, damped,
-                         linear_solver, chunk_size, memory_budget, progress, mesh, threads)
+        return _traced_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver)
+    fields = _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,
+                         memory_budget, progress, mesh, threads)
     if out_sharding is not None:
         q_sharding, lane_sharding = out_sharding
         return Solution(jax.device_put(fields[0], q_sharding),
@@ -162,14 +156,19 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
     return Solution(*(jax.device_put(f) for f in fields))
 
 
-def _host_solve(fn_or_cons, q0s, t, params, atol, rtol, max_iter, method, damped,
-                linear_solver, chunk_size, memory_budget, progress, mesh, threads):
+def _traced_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver):
+    """Inside a user's jit or grad: one traced loop over all guesses (every guess then runs as
+    long as the slowest), differentiable."""
+    solver = solvers.select(cons, jax.ShapeDtypeStruct(q0s.shape[1:], q0s.dtype), t, params,
+                            linear_solver)
+    return _batch_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
+
+
+def _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,
+                memory_budget, progress, mesh, threads):
     """The host's chunk loop over the rows of the NumPy array ``q0s``: the fields of the
     :class:`Solution`, as NumPy arrays."""
-    cons = as_constraints(fn_or_cons)
-    opts = options(atol, rtol, max_iter, damped, method)
     dtype = q0s.dtype
-    t = time_scalar(t, dtype)
     atol, rtol = resolve_tolerances(dtype, atol, rtol)
     params = jax.tree_util.tree_map(_on_device, params)
     solver = solvers.select(cons, jax.ShapeDtypeStruct(q0s.shape[1:], dtype), t, params,
