@@ -117,6 +117,33 @@ def test_a_mechanism_that_cannot_close_stops_at_a_local_minimum_early():
     assert int(newton.status) == Status.MAX_ITERATIONS and int(newton.iterations) == 50
 
 
+def test_a_stationary_point_is_a_local_minimum_only_where_c_curves_upward():
+    # |C|^2 has a vanishing gradient off the roots at each of these points; only the first
+    # is a minimum of it. C_q is singular at all three.
+    minimum = lambda q, t: jnp.stack([q[0] ** 2 + 1.0, q[1]])  # noqa: E731 (x = 0: no root)
+    maximum = lambda q, t: jnp.stack([1.0 - q[0] ** 2, q[1]])  # noqa: E731 (roots x = +-1)
+    saddle = lambda q, t: jnp.stack([q[0] ** 2 - q[1] ** 2 + 1.0])  # noqa: E731 (x, y = 0)
+    guesses = np.array([[0.0, 0.3], [0.4, -0.2], [0.0, 0.0]])
+    for method in ("auto", "lm"):
+        at_min = jaxmb.solve_batch(minimum, guesses, method=method)
+        assert (np.asarray(at_min.status) == Status.LOCAL_MINIMUM).all()
+        np.testing.assert_allclose(np.asarray(at_min.q), 0.0, atol=1e-3)
+        at_max = jaxmb.solve_batch(maximum, guesses, method=method)
+        # x = 0 stays on the crest (the gradient has no x part there); x = 0.4 rolls to a root
+        assert list(np.asarray(at_max.status)) == [Status.SINGULAR_JACOBIAN, Status.CONVERGED,
+                                                   Status.SINGULAR_JACOBIAN]
+        np.testing.assert_allclose(np.asarray(at_max.q[1]), [1.0, 0.0], atol=1e-12)
+        at_saddle = jaxmb.solve_batch(saddle, guesses, method=method)
+        status = np.asarray(at_saddle.status)
+        assert status[2] == Status.SINGULAR_JACOBIAN and (status[:2] == Status.CONVERGED).all()
+    # the same answer from one guess, eagerly and under jit and vmap
+    one = jaxmb.solve(maximum, jnp.array([0.0, 0.3]))
+    jitted = jax.jit(lambda q: jaxmb.solve(maximum, q).status)(jnp.array([0.0, 0.3]))
+    mapped = jax.vmap(lambda q: jaxmb.solve(maximum, q).status)(jnp.asarray(guesses))
+    assert int(one.status) == int(jitted) == Status.SINGULAR_JACOBIAN
+    assert list(np.asarray(mapped)) == list(np.asarray(at_max.status))
+
+
 # -------------------------------------------------------- what every method keeps doing
 
 

@@ -85,10 +85,11 @@ def test_singular_jacobian_in_a_batch():
     _assert_good_unaffected(m.constraints, [(0, q0s[0]), (2, q0s[2])], sols, m.params,
                             method="newton")
     # r = 0 is a maximum of |c^2 + h^2 - r^2| along r: the gradient of |C|^2 has no r part
-    # there, so the globalised method stops at it, not at a root
+    # there, so the globalised method stops on that line, but at no minimum: C_q is singular
     auto = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
-    assert list(np.asarray(auto.status)) == [Status.CONVERGED, Status.LOCAL_MINIMUM,
+    assert list(np.asarray(auto.status)) == [Status.CONVERGED, Status.SINGULAR_JACOBIAN,
                                              Status.CONVERGED]
+    assert float(auto.q[1, 0]) == 0.0
 
 
 def test_badly_scaled_regular_jacobian_is_not_singular():

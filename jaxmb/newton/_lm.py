@@ -18,7 +18,10 @@ lambda Newton's step.
 A lane whose gradient of |C|^2 vanishes while C does not (every column of J at most ``gtol`` in
 cosine from C) sits at a local minimum that is not a root, and stops with
 ``Status.LOCAL_MINIMUM``; so does one whose damping has grown past any step that rounding lets
-decrease |C|.
+decrease |C|. Such a stop is a minimum only where |C|^2 curves upward in every direction (its
+Hessian, J^T J + sum_i C_i grad^2 C_i, positive semidefinite): at a maximum or a saddle of |C|,
+where the gradient can vanish off a root only because J is singular, the lane stops with
+``Status.SINGULAR_JACOBIAN`` instead.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..constraints import jacobian_of
 from ..solvers import dense_linearization
 from ..solvers._base import gauss
 from ._types import RUNNING, Status, first_true
@@ -66,6 +70,36 @@ def _spd_solve(A, b):
     if n <= UNROLL_MAX_N:
         return gauss(A, b, n)[0]
     return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
+
+
+def _positive_definite(A):
+    """Whether one lane's symmetric A is positive definite: its Cholesky factorisation, by
+    LAPACK above ``UNROLL_MAX_N`` and unrolled below (no pivoting: a pivot <= 0 says no)."""
+    n = A.shape[0]
+    if n > UNROLL_MAX_N:
+        return jnp.all(jnp.isfinite(jnp.linalg.cholesky(A)))
+    idx = jnp.arange(n)
+    ok = jnp.ones((), bool)
+    for c in range(n):
+        piv = A[c, c]
+        ok = ok & (piv > 0)
+        piv = jnp.where(piv > 0, piv, 1.0)
+        below = jnp.where(idx > c, A[:, c], 0.0)
+        A = A - below[:, None] * below[None, :] / piv
+    return ok
+
+
+def _is_minimum(f, mode, q):
+    """Whether |C|^2 has a local minimum at one lane's stationary point q: its Hessian there is
+    positive semidefinite, to within sqrt(eps) of its largest entry (a valley of minima, as
+    the least-squares points of inconsistent linear equations, counts)."""
+    n = q.shape[0]
+    # the Jacobian of the gradient J^T C, each taken as C_q is (``mode``)
+    H = jacobian_of(lambda x: jacobian_of(f, x, mode).T @ f(x), q, mode)
+    H = 0.5 * (H + H.T)
+    scale = jnp.max(jnp.abs(H)) if n else jnp.zeros((), q.dtype)
+    tau = jnp.sqrt(jnp.finfo(q.dtype).eps) * jnp.where(scale > 0, scale, 1.0)
+    return _positive_definite(H + tau * jnp.eye(n, dtype=q.dtype)) | ~jnp.all(jnp.isfinite(H))
 
 
 def _lm_lane(f, max_iter, gtol, q, k, status, residual_norm, step_norm, ext: LM, r, rnorm,
@@ -143,6 +177,14 @@ def lm_pass(f, mode, opts, st, r, rnorm, r_finite, tolerance):
     q, k, status, residual_norm, step_norm, ext, r2, rn2, rf2 = lanes(lane)(
         st.q, st.k, st.status, st.residual_norm, st.step_norm, st.extra, r, rnorm, r_finite,
         J, tol, lin.finite)
+    # a lane that has just stopped for a vanishing gradient: a minimum, or a maximum or saddle
+    # of |C| (checked only when some lane stopped so, since it costs a Hessian per lane)
+    fresh = (status == Status.LOCAL_MINIMUM) & (st.status == RUNNING)
+    status = jax.lax.cond(
+        jnp.any(fresh),
+        lambda: jnp.where(fresh & ~lanes(lambda q_: _is_minimum(f, mode, q_))(q),
+                          jnp.int32(Status.SINGULAR_JACOBIAN), status),
+        lambda: status)
     new = st._replace(q=q, q_prev=jnp.where((q != st.q).any(axis=1, keepdims=True), st.q,
                                             st.q_prev),
                       k=k, status=status, residual_norm=residual_norm, step_norm=step_norm,

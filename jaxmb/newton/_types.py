@@ -36,8 +36,9 @@ _MESSAGES = {
     ),
     Status.SINGULAR_JACOBIAN: (
         "the constraint Jacobian C_q is singular at the last iterate (a locked or toggle "
-        "position, or redundant constraints in a square system): move the guess, or check the "
-        "model with jaxmb.degrees_of_freedom."
+        "position, redundant constraints in a square system, or a maximum or saddle point of "
+        "|C|, where the globalised methods stop because the gradient of |C|^2 vanishes off a "
+        "root): move the guess, or check the model with jaxmb.degrees_of_freedom."
     ),
     Status.NONFINITE: (
         "a NaN or inf appeared in q, C or C_q (q0 outside the domain of C, for instance "
