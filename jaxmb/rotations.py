@@ -53,6 +53,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validation import renamed
+
 __all__ = [
     "angular_velocity",
     "angular_velocity_to_euler_rates",
@@ -61,16 +63,19 @@ __all__ = [
     "conjugate_euler_parameters",
     "e_matrix",
     "euler_parameter_rates",
+    "euler_parameters_gimbal_lock",
     "euler_parameters_to_axis_angle",
     "euler_parameters_to_euler",
     "euler_parameters_to_matrix",
     "euler_rate_matrix",
     "euler_rate_matrix_inverse",
+    "euler_rates_singular",
     "euler_rates_to_angular_velocity",
     "euler_to_euler_parameters",
     "euler_to_matrix",
     "from_scipy_quat",
     "g_matrix",
+    "matrix_gimbal_lock",
     "matrix_to_euler",
     "matrix_to_euler_parameters",
     "normalize",
@@ -520,40 +525,65 @@ def euler_to_matrix(angles, seq="ZXZ"):
     return _euler_to_matrix(angles, code)
 
 
-def euler_parameters_to_euler(p, seq="ZXZ", *, return_gimbal_lock=False):
+_LOCK_FLAG = "the flag has its own function"
+
+
+@renamed(return_gimbal_lock=f"{_LOCK_FLAG}, euler_parameters_gimbal_lock(p, seq)")
+def euler_parameters_to_euler(p, seq="ZXZ"):
     """Euler angles of the rotation given by Euler parameters.
 
     Args:
       p: Euler parameters ``[e0, e1, e2, e3]``, scalar first, shape ``(..., 4)``. Need not be
         unit: only the direction of ``p`` matters (``p`` and ``-p`` give the same angles).
       seq: Euler sequence, as in :func:`euler_to_matrix`.
-      return_gimbal_lock: also return a boolean array, shape ``(...)``, true where the sequence
-        is at gimbal lock.
 
     Returns:
       Angles, shape ``(..., 3)``, in scipy's ``as_euler`` ranges (module docstring). At gimbal
       lock the third angle is exactly 0 and the first carries the rotation; the angles always
       rebuild the rotation. Lock is declared when the middle angle is within ``64 * eps`` of
-      its singular value (eps of the input dtype), so the rebuilt matrix matches to ~128 eps.
+      its singular value (eps of the input dtype), so the rebuilt matrix matches to ~128 eps;
+      :func:`euler_parameters_gimbal_lock` says where.
     """
     code = _seq_code(seq, "euler_parameters_to_euler")
     p = _checked(p, (4,), "euler_parameters_to_euler", "p")
-    angles, locked = _ep_to_euler(p, code)
-    return (angles, locked) if return_gimbal_lock else angles
+    return _ep_to_euler(p, code)[0]
 
 
-def matrix_to_euler(A, seq="ZXZ", *, return_gimbal_lock=False):
+def euler_parameters_gimbal_lock(p, seq="ZXZ"):
+    """Where :func:`euler_parameters_to_euler` finds the rotation at gimbal lock (and sets the
+    third angle to 0): a boolean array, shape ``(...)``.
+
+    Example::
+
+        p = rot.euler_to_euler_parameters(np.array([0.3, 0.0, 0.2]), "ZXZ")
+        bool(rot.euler_parameters_gimbal_lock(p, "ZXZ"))   # True: the middle angle is 0
+    """
+    code = _seq_code(seq, "euler_parameters_gimbal_lock")
+    p = _checked(p, (4,), "euler_parameters_gimbal_lock", "p")
+    return _ep_to_euler(p, code)[1]
+
+
+def matrix_gimbal_lock(A, seq="ZXZ"):
+    """Where :func:`matrix_to_euler` finds the rotation matrix at gimbal lock (and sets the
+    third angle to 0): a boolean array, shape ``(...)``."""
+    code = _seq_code(seq, "matrix_gimbal_lock")
+    A = _checked(A, (3, 3), "matrix_gimbal_lock", "A")
+    return _matrix_to_euler(A, code)[1]
+
+
+@renamed(return_gimbal_lock=f"{_LOCK_FLAG}, matrix_gimbal_lock(A, seq)")
+def matrix_to_euler(A, seq="ZXZ"):
     """Euler angles of a rotation matrix.
 
     Args:
       A: rotation matrix, shape ``(..., 3, 3)``.
       seq: Euler sequence, as in :func:`euler_to_matrix`.
-      return_gimbal_lock: also return a boolean array, shape ``(...)``, true at gimbal lock.
 
     Returns:
       Angles, shape ``(..., 3)``, in scipy's ``as_euler`` ranges: first and third in
       ``[-pi, pi]``, second in ``[0, pi]`` (proper Euler) or ``[-pi/2, pi/2]`` (Tait-Bryan).
-      At gimbal lock the third angle is set to 0 (scipy's rule), without a warning.
+      At gimbal lock the third angle is set to 0 (scipy's rule), without a warning;
+      :func:`matrix_gimbal_lock` says where.
 
     The matrix goes through :func:`matrix_to_euler_parameters` (Euler parameters
     ``[e0, e1, e2, e3]``, scalar first) and :func:`euler_parameters_to_euler`, which is accurate
@@ -561,8 +591,7 @@ def matrix_to_euler(A, seq="ZXZ", *, return_gimbal_lock=False):
     """
     code = _seq_code(seq, "matrix_to_euler")
     A = _checked(A, (3, 3), "matrix_to_euler", "A")
-    angles, locked = _matrix_to_euler(A, code)
-    return (angles, locked) if return_gimbal_lock else angles
+    return _matrix_to_euler(A, code)[0]
 
 
 def euler_parameters_to_matrix(p):
@@ -799,7 +828,11 @@ def euler_rate_matrix(angles, seq="ZXZ", frame="global"):
     return _rate_matrix(angles, code, body)
 
 
-def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global", *, return_singular=False):
+_SINGULAR_FLAG = "the flag has its own function, euler_rates_singular(angles, seq, frame)"
+
+
+@renamed(return_singular=_SINGULAR_FLAG)
+def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global"):
     """Matrix ``B^-1`` with ``angle_rates = B^-1 @ omega``, safe at gimbal lock.
 
     Away from lock this is the exact inverse of :func:`euler_rate_matrix`. Where
@@ -814,18 +847,25 @@ def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global", *, return_singu
       angles: shape ``(..., 3)``, radians.
       seq: Euler sequence, as in :func:`euler_to_matrix`.
       frame: ``"global"`` or ``"body"``: the frame ``omega`` is given in.
-      return_singular: also return a boolean array, shape ``(...)``, true where ``B`` was
-        singular.
 
     Returns:
-      Shape ``(..., 3, 3)`` (and the flag). Near, but not at, lock the entries grow like
-      ``1 / |det B|``: that is the true inverse.
+      Shape ``(..., 3, 3)``. Near, but not at, lock the entries grow like ``1 / |det B|``:
+      that is the true inverse. :func:`euler_rates_singular` says where ``B`` is singular.
     """
     code = _seq_code(seq, "euler_rate_matrix_inverse")
     body = _frame_code(frame, "euler_rate_matrix_inverse")
     angles = _checked(angles, (3,), "euler_rate_matrix_inverse", "angles")
-    inv, singular = _rate_matrix_inverse(angles, code, body)
-    return (inv, singular) if return_singular else inv
+    return _rate_matrix_inverse(angles, code, body)[0]
+
+
+def euler_rates_singular(angles, seq="ZXZ", frame="global"):
+    """Where the Euler-rate matrix ``B`` is singular (gimbal lock: ``|det B| <= 32 eps``), as
+    :func:`euler_rate_matrix_inverse` and :func:`angular_velocity_to_euler_rates` decide
+    (there the third rate is zero): a boolean array, shape ``(...)``."""
+    code = _seq_code(seq, "euler_rates_singular")
+    body = _frame_code(frame, "euler_rates_singular")
+    angles = _checked(angles, (3,), "euler_rates_singular", "angles")
+    return _rate_matrix_inverse(angles, code, body)[1]
 
 
 def euler_rates_to_angular_velocity(angles, angle_rates, seq="ZXZ", frame="global"):
@@ -847,25 +887,22 @@ def euler_rates_to_angular_velocity(angles, angle_rates, seq="ZXZ", frame="globa
     return jnp.einsum("...ij,...j->...i", B, rates.astype(dtype))
 
 
-def angular_velocity_to_euler_rates(
-    angles, omega, seq="ZXZ", frame="global", *, return_singular=False
-):
+@renamed(return_singular=_SINGULAR_FLAG)
+def angular_velocity_to_euler_rates(angles, omega, seq="ZXZ", frame="global"):
     """Euler-angle rates ``B^-1(angles) @ omega`` (see :func:`euler_rate_matrix_inverse`).
 
     Args:
       angles: shape ``(..., 3)``, radians. omega: shape ``(..., 3)``, in ``frame``.
       seq: Euler sequence. frame: ``"global"`` or ``"body"``.
-      return_singular: also return the boolean gimbal-lock flag, shape ``(...)``; at lock
-        the third rate is zero.
 
     Returns:
-      Shape ``(..., 3)`` (and the flag).
+      Shape ``(..., 3)``; at gimbal lock (:func:`euler_rates_singular`) the third rate is
+      zero.
     """
     fn = "angular_velocity_to_euler_rates"
     code, body = _seq_code(seq, fn), _frame_code(frame, fn)
     angles = _checked(angles, (3,), fn, "angles")
     omega = _checked(omega, (3,), fn, "omega")
     dtype = _common_dtype(angles, omega)
-    inv, singular = _rate_matrix_inverse(angles.astype(dtype), code, body)
-    rates = jnp.einsum("...ij,...j->...i", inv, omega.astype(dtype))
-    return (rates, singular) if return_singular else rates
+    inv, _ = _rate_matrix_inverse(angles.astype(dtype), code, body)
+    return jnp.einsum("...ij,...j->...i", inv, omega.astype(dtype))

@@ -123,7 +123,7 @@ def test_euler_to_matrix_and_parameters_vs_scipy(seq, rng):
 def test_matrix_to_euler_vs_scipy(seq, rng):
     ref = uniform_rotations(rng, N)
     A = ref.as_matrix()
-    angles, lock = rot.matrix_to_euler(A, seq, return_gimbal_lock=True)
+    angles, lock = rot.matrix_to_euler(A, seq), rot.matrix_gimbal_lock(A, seq)
     angles = np.asarray(angles)
     assert not np.any(np.asarray(lock))
     assert np.abs(angle_diff(angles, scipy_euler(ref, seq))).max() <= TOL_ANGLES
@@ -152,8 +152,12 @@ def test_gimbal_lock_neighbourhood(seq, rng):
     angles_in, offsets = near_lock_angles(rng, N, seq)
     ref = Rotation.from_euler(seq, angles_in)
     A = ref.as_matrix()
-    angles, lock = rot.matrix_to_euler(A, seq, return_gimbal_lock=True)
-    angles, lock = np.asarray(angles), np.asarray(lock)
+    angles, lock = np.asarray(rot.matrix_to_euler(A, seq)), np.asarray(
+        rot.matrix_gimbal_lock(A, seq))
+    # the Euler-parameter route flags the same rotations
+    np.testing.assert_array_equal(
+        np.asarray(rot.euler_parameters_gimbal_lock(rot.matrix_to_euler_parameters(A), seq)),
+        lock)
     assert np.all(np.isfinite(angles))
     check_ranges(angles, seq)
     np.testing.assert_allclose(np.asarray(rot.euler_to_matrix(angles, seq)), A, atol=TOL_MATRIX)
@@ -370,17 +374,15 @@ def test_euler_rate_inverse(seq, rng):
     angles[locked_in, 1] = np.asarray(singular_middles(seq))[rng.integers(0, 2, n // 4)]
     for frame in ("global", "body"):
         B = np.asarray(rot.euler_rate_matrix(angles, seq, frame))
-        inv, singular = rot.euler_rate_matrix_inverse(angles, seq, frame, return_singular=True)
-        inv, singular = np.asarray(inv), np.asarray(singular)
+        inv = np.asarray(rot.euler_rate_matrix_inverse(angles, seq, frame))
+        singular = np.asarray(rot.euler_rates_singular(angles, seq, frame))
         assert np.all(np.isfinite(inv))
         np.testing.assert_array_equal(singular, locked_in)
         eye = np.broadcast_to(np.eye(3), (n, 3, 3))
         np.testing.assert_allclose(inv[~singular] @ B[~singular], eye[~singular], atol=1e-9)
         # At lock: B B^+ omega = omega for omega = B r, and the third rate is zero.
         w = np.einsum("nij,nj->ni", B, rng.normal(size=(n, 3)))
-        r, flag = rot.angular_velocity_to_euler_rates(angles, w, seq, frame, return_singular=True)
-        r = np.asarray(r)
-        np.testing.assert_array_equal(np.asarray(flag), singular)
+        r = np.asarray(rot.angular_velocity_to_euler_rates(angles, w, seq, frame))
         np.testing.assert_allclose(np.einsum("nij,nj->ni", B, r), w, atol=1e-9)
         assert np.all(r[singular, 2] == 0.0)
 
@@ -598,11 +600,10 @@ def _inputs(kinds, batch, dtype, rng):
 PUBLIC = {
     "skew": (rot.skew, ["vec3"], [(3, 3)]),
     "euler_to_matrix": (lambda a: rot.euler_to_matrix(a, "zyx"), ["angles"], [(3, 3)]),
-    "matrix_to_euler": (
-        lambda A: rot.matrix_to_euler(A, "XYX", return_gimbal_lock=True),
-        ["matrix"],
-        [(3,), ()],
-    ),
+    "matrix_to_euler": (lambda A: rot.matrix_to_euler(A, "XYX"), ["matrix"], [(3,)]),
+    "matrix_gimbal_lock": (lambda A: rot.matrix_gimbal_lock(A, "XYX"), ["matrix"], [()]),
+    "euler_parameters_gimbal_lock": (
+        lambda p: rot.euler_parameters_gimbal_lock(p, "zyz"), ["quat"], [()]),
     "axis_angle_to_euler_parameters": (
         rot.axis_angle_to_euler_parameters,
         ["vec3", "scalar"],
@@ -636,10 +637,8 @@ PUBLIC = {
     "g_matrix": (rot.g_matrix, ["quat"], [(3, 4)]),
     "euler_rate_matrix": (lambda a: rot.euler_rate_matrix(a, "ZYZ", "body"), ["angles"], [(3, 3)]),
     "euler_rate_matrix_inverse": (
-        lambda a: rot.euler_rate_matrix_inverse(a, "xyz", return_singular=True),
-        ["angles"],
-        [(3, 3), ()],
-    ),
+        lambda a: rot.euler_rate_matrix_inverse(a, "xyz"), ["angles"], [(3, 3)]),
+    "euler_rates_singular": (lambda a: rot.euler_rates_singular(a, "xyz"), ["angles"], [()]),
     "euler_rates_to_angular_velocity": (
         lambda a, r: rot.euler_rates_to_angular_velocity(a, r, "ZXZ"),
         ["angles", "vec3"],
@@ -656,6 +655,20 @@ PUBLIC = {
 def test_every_public_function_is_covered():
     covered = set(PUBLIC)
     assert covered == set(rot.__all__)
+
+
+def test_flags_that_changed_the_arity_are_gone_with_a_pointer():
+    A = np.eye(3)
+    with pytest.raises(TypeError, match="matrix_gimbal_lock"):
+        rot.matrix_to_euler(A, "ZXZ", return_gimbal_lock=True)
+    with pytest.raises(TypeError, match="euler_parameters_gimbal_lock"):
+        rot.euler_parameters_to_euler(np.array([1.0, 0, 0, 0]), "ZXZ", return_gimbal_lock=True)
+    for fn, args in ((rot.euler_rate_matrix_inverse, (np.zeros(3),)),
+                     (rot.angular_velocity_to_euler_rates, (np.zeros(3), np.ones(3)))):
+        with pytest.raises(TypeError, match="euler_rates_singular"):
+            fn(*args, "ZXZ", return_singular=True)
+    assert bool(rot.matrix_gimbal_lock(A, "ZXZ")) and bool(rot.euler_rates_singular(
+        np.zeros(3), "ZXZ"))
 
 
 def _leaves(out):
@@ -701,7 +714,9 @@ def test_jit_vmap_grad(name, rng):
 
     def scalar(*x):
         leaves = jax.tree_util.tree_leaves(f(*x))
-        return sum(jnp.sum(jnp.sin(leaf)) for leaf in leaves if leaf.dtype != bool)
+        # a flag alone (a boolean output) has zero derivatives, which must still be finite
+        return sum((jnp.sum(jnp.sin(leaf)) for leaf in leaves if leaf.dtype != bool),
+                   0.0 * jnp.sum(x[0]))
 
     argnums = tuple(range(len(xs)))
     mapped, grads = jax.jit(lambda *x: (jax.vmap(f)(*x), jax.grad(scalar, argnums)(*x)))(*xs)
@@ -734,7 +749,7 @@ def test_float32_special_sets():
     for seq in ("ZXZ", "xyz"):
         angles = special_angles(seq).astype(np.float32)
         A = rot.euler_to_matrix(angles, seq)
-        back, lock = rot.matrix_to_euler(A, seq, return_gimbal_lock=True)
+        back, lock = rot.matrix_to_euler(A, seq), rot.matrix_gimbal_lock(A, seq)
         assert back.dtype == np.float32 and np.all(np.isfinite(np.asarray(back)))
         assert bool(lock[1]) and bool(lock[2])
         err = np.abs(np.asarray(rot.euler_to_matrix(back, seq)) - np.asarray(A)).max()
