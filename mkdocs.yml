@@ -58,6 +58,7 @@ nav:
       - The command line: cli.md
       - Performance: performance.md
   - Contributing:
+      - Design: design.md
       - Internals: internals.md
       - Development: development.md
       - Changelog: changelog.md

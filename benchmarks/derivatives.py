@@ -8,8 +8,7 @@ gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt, for every state of a batch, 
 measured in the same run on the same random states:
 
 - jaxmb: ``Constraints(fn).batched("acceleration_rhs")``, a jvp of a jvp along (q_dot, 1)
-  under vmap, compiled by jaxmb, which at the first call times XLA's default and older loop
-  emitters on the batch and keeps the faster (the choice is printed); on states as rows (B, n)
+  under vmap, compiled by jaxmb as one program; on states as rows (B, n)
   and as columns (n, B) (``batch_axis=-1``); also, as a user's own code would be,
   ``jit(vmap(Constraints(fn).acceleration_rhs))`` in both layouts;
 - hessian: ``jax.hessian`` of C in x = (q, t), materialised as (m, n+1, n+1) per state and
