@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import os
 import shutil
 import sys
@@ -87,10 +88,13 @@ def main(argv=None):
 
             def call(side, probs=probs, q0s=q0s):
                 prob, pkg = probs[side], packages[side]
+                # the limit's keyword and the count's field as each side spells them
+                limit = "max_steps" if "max_steps" in inspect.signature(
+                    pkg.solve_batch).parameters else "max_iter"
                 sol = pkg.solve_batch(prob.model.constraints, q0s, prob.t, prob.model.params,
-                                      atol=1e-10, rtol=0.0, max_iter=50, threads=args.threads,
-                                      devices="all" if args.devices else None)
-                return jax.block_until_ready((sol.q, sol.status, sol.iterations))
+                                      atol=1e-10, rtol=0.0, threads=args.threads,
+                                      devices="all" if args.devices else None, **{limit: 50})
+                return jax.block_until_ready((sol.q, sol.status, sol[2]))
 
             outs = {side: call(side) for side in packages}
             same = all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)

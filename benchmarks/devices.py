@@ -58,7 +58,7 @@ def _measure(key, device, B, rounds, devices_arg):
         try:
             return jax.block_until_ready(jaxmb.solve_batch(
                 prob.model.constraints, q0s, prob.t, prob.model.params, atol=1e-10, rtol=0.0,
-                max_iter=50, devices=devices_arg))
+                max_steps=50, devices=devices_arg))
         finally:
             os.environ["JAXMB_DISABLE"] = ""
 
@@ -82,7 +82,7 @@ def _agreement(a, b):
     import numpy as np
 
     if not (np.array_equal(np.asarray(a.status), np.asarray(b.status))
-            and np.array_equal(np.asarray(a.iterations), np.asarray(b.iterations))):
+            and np.array_equal(np.asarray(a.steps), np.asarray(b.steps))):
         return "DIFFER"
     qa, qb = np.asarray(a.q), np.asarray(b.q)
     if np.array_equal(qa, qb, equal_nan=True):

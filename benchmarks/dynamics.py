@@ -100,7 +100,7 @@ def problem(B, seed):
     angles = np.random.default_rng(seed).uniform(-ANGLE, ANGLE, (B, 2))
     q0s = np.stack([jaxmb.models.double_pendulum(angles=tuple(a)).q0 for a in angles])
     consistent = jax.jit(jax.vmap(lambda q, v: jaxmb.consistent_initial_state(
-        model.dynamics, q, v, 0.0, model.params)))
+        model.dynamics, q, v, 0.0, model.params)[:2]))
     q0s, q_dot0s = consistent(jnp.asarray(q0s), jnp.zeros_like(jnp.asarray(q0s)))
     return model, np.asarray(q0s), np.asarray(q_dot0s)
 
@@ -151,7 +151,7 @@ def scipy_rhs(model):
     dyn, P, n = model.dynamics, model.params, len(model.q0)
 
     def rhs(t, y):
-        q_ddot, _ = jaxmb.forward_accelerations(dyn, y[:n], y[n:], t, P)
+        q_ddot = jaxmb.forward_accelerations(dyn, y[:n], y[n:], t, P).q_ddot
         return jnp.concatenate([y[n:], q_ddot])
 
     f = jax.jit(rhs)
@@ -531,7 +531,7 @@ def stiff(args, device):
     q0, qd0 = model.q0, np.zeros(3)
     times = np.linspace(0.0, 1.0, 11)
     q0, qd0 = (np.asarray(x) for x in jaxmb.consistent_initial_state(
-        dyn, q0, qd0, 0.0, model.params))
+        dyn, q0, qd0, 0.0, model.params)[:2])
 
     def jx(P, rtol, atol):
         return jax.block_until_ready(jaxmb.simulate(dyn, q0, qd0, times, P, rtol=rtol,
@@ -590,7 +590,7 @@ def stiff(args, device):
 def spring_model_rhs(dyn, P):
     """(fun, jac) for solve_ivp of the spring pendulum, as scipy_rhs."""
     def rhs(t, y):
-        q_ddot, _ = jaxmb.forward_accelerations(dyn, y[:3], y[3:], t, P)
+        q_ddot = jaxmb.forward_accelerations(dyn, y[:3], y[3:], t, P).q_ddot
         return jnp.concatenate([y[3:], q_ddot])
 
     f, J = jax.jit(rhs), jax.jit(jax.jacfwd(rhs, argnums=1))

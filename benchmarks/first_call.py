@@ -43,10 +43,10 @@ def _child(key, batch, cache, threads):
     prob = problems()[key]
     q0s = jax.numpy.asarray(prob.guesses(batch, np.random.default_rng(0)))
 
-    def run():  # the solve alone: Solution.converged would add an op-by-op compile
+    def run():  # the solve alone: Solution.ok would add an op-by-op compile
         start = time.perf_counter()
         sol = jaxmb.solve_batch(prob.model.constraints, q0s, prob.t, prob.model.params,
-                                atol=TOL, rtol=0.0, max_iter=MAX_ITER, threads=threads)
+                                atol=TOL, rtol=0.0, max_steps=MAX_ITER, threads=threads)
         jax.block_until_ready(sol.q)
         return time.perf_counter() - start
 

@@ -179,8 +179,8 @@ def _child(key, B, seed, repeats):
 
     def run(q0s_, params):
         sols = jaxmb.solve_batch(prob.model.constraints, q0s_, prob.t, params, atol=TOL,
-                                 rtol=0.0, max_iter=MAX_ITER, devices="all")
-        return sols.q, sols.converged
+                                 rtol=0.0, max_steps=MAX_ITER, devices="all")
+        return sols.q, sols.ok
 
     q, ok, wall, comp = time_jax(run, q0s, prob.model.params, repeats)
     print(json.dumps(dict(solves_per_s=B / wall, wall_s=wall, compile_s=comp,
@@ -191,8 +191,8 @@ def _child(key, B, seed, repeats):
 def make_jaxmb(model, t, threads=None):
     def run(q0s, params):
         sols = jaxmb.solve_batch(model.constraints, q0s, t, params, atol=TOL, rtol=0.0,
-                                 max_iter=MAX_ITER, threads=threads)
-        return sols.q, sols.converged
+                                 max_steps=MAX_ITER, threads=threads)
+        return sols.q, sols.ok
 
     return run
 

@@ -68,10 +68,10 @@ def residual_max(model, q):
 def run_jaxmb(model, q0s, peer):
     method = peer.split(":")[1]
     kwargs = dict(method="newton", damped=True) if method == "damped" else dict(method=method)
-    sols = jaxmb.solve_batch(model.constraints, q0s, 0.0, model.params, max_iter=MAX_ITER,
+    sols = jaxmb.solve_batch(model.constraints, q0s, 0.0, model.params, max_steps=MAX_ITER,
                              **kwargs)
     sols.q.block_until_ready()
-    return np.asarray(sols.q), np.asarray(sols.converged)
+    return np.asarray(sols.q), np.asarray(sols.ok)
 
 
 def make_scipy(model, method):

@@ -58,7 +58,7 @@ def _worker(args):
             best = min(best, time.perf_counter() - t0)
         rows.append(dict(devices=len(devices), batch=B, wall_s=best,
                          compile_s=max(first - best, 0.0), solves_per_s=B / best,
-                         converged=float(np.mean(np.asarray(s.converged)))))
+                         converged=float(np.mean(np.asarray(s.ok)))))
         print(json.dumps(rows[-1]), flush=True)
     kind = f"{devices[0].device_kind} ({devices[0].platform})"
     print("RESULT " + json.dumps(dict(device=kind, rows=rows)), flush=True)

@@ -33,7 +33,7 @@ guesses = rng.uniform(-4, 4, size=(args.guesses, 9))
 guesses[:, 2] = m.params["theta0"]  # the crank angle is driven; the rest is random
 sols = jaxmb.solve_batch(m.constraints, guesses, 0.0, m.params, damped=True)
 print(sols.summary())
-configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[2, 5, 8])
+configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[2, 5, 8])
 print(f"{len(counts)} distinct configurations:")
 exact = {mode: models.four_bar_closed_form(m.params["theta0"], mode=mode, **geometry)
          for mode in ("open", "crossed")}

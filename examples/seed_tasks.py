@@ -48,5 +48,5 @@ print(f"        the hand-derived closed forms (row 2 of C_ddot corrected) agree 
 m4 = jaxmb.models.seed_task4()
 sol = jaxmb.solve(m4.constraints, m4.q0, params=m4.params)
 r, phi = np.asarray(sol.q)
-print(f"task 4: r = {r:.6f}, phi = {phi:.6f} rad in {int(sol.iterations)} iterations,",
+print(f"task 4: r = {r:.6f}, phi = {phi:.6f} rad in {int(sol.steps)} iterations,",
       jaxmb.Status(int(sol.status)).name)

@@ -13,7 +13,10 @@ from ._compile import enable_compilation_cache as enable_compilation_cache
 from ._status import DynamicsStatus as DynamicsStatus
 from .constraints import Constraints as Constraints
 from .constraints import degrees_of_freedom as degrees_of_freedom
+from .dynamics import Accelerations as Accelerations
 from .dynamics import Dynamics as Dynamics
+from .dynamics import InitialState as InitialState
+from .dynamics import Reactions as Reactions
 from .dynamics import Simulation as Simulation
 from .dynamics import consistent_initial_state as consistent_initial_state
 from .dynamics import forward_accelerations as forward_accelerations
@@ -35,10 +38,13 @@ from .newton import unique_solutions as unique_solutions
 __version__ = "0.1.0"
 
 __all__ = [
+    "Accelerations",
     "Constraints",
     "Dynamics",
     "DynamicsStatus",
+    "InitialState",
     "KinematicAnalysis",
+    "Reactions",
     "Simulation",
     "Solution",
     "Status",

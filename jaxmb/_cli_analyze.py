@@ -470,7 +470,7 @@ def _run(args) -> int:
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot))
     m = int(jax.eval_shape(lambda x: cons(x, times[0], params), q0).shape[0])
-    first_ok = np.flatnonzero(np.asarray(res.converged))
+    first_ok = np.flatnonzero(np.asarray(res.ok))
     dof_text = ""
     if first_ok.size:
         k = int(first_ok[0])

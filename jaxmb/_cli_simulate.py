@@ -225,8 +225,7 @@ def _run(args) -> int:
     print(f"  {len(names)} coordinates, {m} constraint equations")
 
     t0 = time.perf_counter()
-    q_init, q_dot_init, status = jaxmb.consistent_initial_state(
-        dyn, q0, q_dot0, times[0], params, return_status=True)
+    q_init, q_dot_init, status = jaxmb.consistent_initial_state(dyn, q0, q_dot0, times[0], params)
     status = jaxmb.DynamicsStatus(int(status))
     if status != jaxmb.DynamicsStatus.OK:
         print(f"jaxmb simulate: the initial state could not be made consistent at t = "

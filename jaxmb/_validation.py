@@ -8,12 +8,15 @@ are left to the solvers, which report them as a status.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["batch_of_coordinates", "coordinates", "float_array", "is_traced", "like",
-           "max_iterations", "nonnegative", "positive_int", "staging", "time_scalar"]
+           "max_iterations", "nonnegative", "positive_int", "removed_field", "renamed", "staging",
+           "time_scalar"]
 
 
 def is_traced(*trees) -> bool:
@@ -92,10 +95,34 @@ def time_scalar(t, dtype, name="t"):
     return t.astype(dtype)
 
 
-def max_iterations(max_iter, name="max_iter"):
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 0:
-        raise ValueError(f"{name} must be a non-negative int, got {max_iter!r}")
-    return int(max_iter)
+def max_iterations(max_steps, name="max_steps"):
+    if not isinstance(max_steps, (int, np.integer)) or isinstance(max_steps, bool) or \
+            max_steps < 0:
+        raise ValueError(f"{name} must be a non-negative int, got {max_steps!r}")
+    return int(max_steps)
+
+
+def renamed(**old_to_new):
+    """A decorator: a call that passes one of the old keyword names gets a TypeError that says
+    what replaced it (``old="what to write now"``)."""
+    def wrap(fn):
+        @functools.wraps(fn)
+        def call(*args, **kwargs):
+            for old, new in old_to_new.items():
+                if old in kwargs:
+                    raise TypeError(f"{fn.__name__}() no longer takes {old}=: {new} "
+                                    f"(see docs/changelog.md)")
+            return fn(*args, **kwargs)
+        return call
+    return wrap
+
+
+def removed_field(cls_name, old, new):
+    """A property for a result field that was renamed: reading it raises an AttributeError
+    that names the new one."""
+    def read(self):
+        raise AttributeError(f"{cls_name}.{old} was renamed: use {new} (see docs/changelog.md)")
+    return property(read, doc=f"Renamed: use {new}.")
 
 
 def positive_int(value, name):

@@ -153,8 +153,11 @@ class Constraints:
             x, y = q
             return jnp.stack([x**2 + y**2 - params["r"]**2, y - jnp.sin(t)])
 
-        cons = jaxmb.Constraints(fn).check(q0, 0.0, {"r": 1.0})  # eager sanity check
-        gamma = jax.vmap(cons.acceleration_rhs, (0, 0, None, None))(qs, q_dots, t, params)
+        params = {"r": 1.0}
+        cons = jaxmb.Constraints(fn).check(jnp.array([1.0, 0.0]), 0.0, params)  # eager check
+        qs = jnp.array([[1.0, 0.0], [0.6, 0.8]])
+        q_dots = jnp.array([[0.0, 1.0], [-0.8, 0.6]])
+        gamma = jax.vmap(cons.acceleration_rhs, (0, 0, None, None))(qs, q_dots, 0.0, params)
     """
 
     def __init__(self, fn: Callable[..., Any], *, name: str | None = None,
@@ -557,52 +560,45 @@ class DegreesOfFreedom(NamedTuple):
 
 
 @_compile.kernel(static_argnames=("cons",))
-def _jacobian_and_singular_values(cons, q, t, params):
+def _dof_jit(cons, q, t, params, rtol):
     J = cons.C_q(q, t, params)
-    if not J.size:
-        return J, jnp.zeros((0,), J.dtype)
-    return J, jnp.linalg.svd(J, compute_uv=False)
+    m, n = J.shape
+    minus_one = jnp.int32(-1)
+    if not m or not n:
+        rank = jnp.zeros((), jnp.int32)
+        return DegreesOfFreedom(jnp.int32(n) - rank, rank, jnp.int32(m) - rank)
+    finite = jnp.all(jnp.isfinite(J))
+    s = jnp.linalg.svd(jnp.where(finite, J, 0.0), compute_uv=False)
+    tol = max(m, n) * jnp.finfo(J.dtype).eps if rtol is None else rtol
+    rank = jnp.sum(s > tol * s[0]).astype(jnp.int32)
+    return DegreesOfFreedom(jnp.where(finite, n - rank, minus_one),
+                            jnp.where(finite, rank, minus_one),
+                            jnp.where(finite, m - rank, minus_one))
 
 
 def degrees_of_freedom(fn_or_cons, q, t=0.0, params=None, *, rtol=None) -> DegreesOfFreedom:
     """Degrees of freedom from the numerical rank of C_q at q.
 
-    Returns ``DegreesOfFreedom(dof, rank, redundant)`` (a NamedTuple, so
+    Returns ``DegreesOfFreedom(dof, rank, redundant)`` (a NamedTuple of int32 scalars, so
     ``dof, rank, redundant = degrees_of_freedom(...)`` works): the ``rank`` of the (m, n)
     Jacobian from its singular values, counting those above ``rtol * sigma_max`` with
     ``rtol = max(m, n) * eps`` of the dtype by default (float64: about 1e-15 per row; float32:
     about 1e-7), ``dof = n - rank`` and ``redundant = m - rank``, the number of constraint
     equations that repeat information of the others (a closed planar loop written with
-    spatial joints, say).
+    spatial joints, say). Where C_q is not finite at q all three are -1 (check the model
+    with ``Constraints.check``).
 
     The rank is local: it is that of C_q at this q. Evaluate it at a consistent (assembled)
     configuration, not at an arbitrary guess, where a toggle position can lower it.
 
-    Eagerly, returns Python ints and raises ``ValueError`` when C_q is not finite at q. Under
-    ``jit``/``vmap`` it returns int32 arrays (and a rank computed from NaNs is meaningless).
+    The same types and values eagerly and under ``jit``/``vmap``; ``int(dof.dof)`` gives a
+    Python int.
+
+    Example::
+
+        m = jaxmb.models.four_bar()
+        dof, rank, redundant = jaxmb.degrees_of_freedom(m.constraints, m.q0, 0.0, m.params)
     """
     cons = as_constraints(fn_or_cons)
-    m, n, rank = _rank(cons, q, t, params, rtol)
-    if rank is None:
-        raise ValueError(f"C_q of {cons.name} is not finite at q; the rank is undefined "
-                         f"there (run {cons!r}.check(q, t, params) to see which rows)")
-    return DegreesOfFreedom(n - rank, rank, m - rank)
-
-
-def _rank(cons, q, t, params, rtol=None):
-    """(m, n, rank) of C_q at q by :func:`degrees_of_freedom`'s rule: a Python int when
-    evaluated eagerly (None where C_q is not finite), an int32 array under a trace."""
-    # eagerly, C_q and its singular values come from one compiled call: op by op, the jvps of
-    # C cost a compilation each in a fresh process (0.45 s for the slider-crank)
-    J, s = _jacobian_and_singular_values(cons, q, t, params)
-    m, n = J.shape
-    if rtol is None:
-        rtol = max(m, n) * float(jnp.finfo(J.dtype).eps)
-    if not is_traced(J):  # the count in NumPy: eager jnp operations compile one by one
-        if not np.all(np.isfinite(np.asarray(J))):
-            return m, n, None
-        s = np.asarray(s)
-        return m, n, int(np.sum(s > rtol * s[0])) if m and n else 0
-    if m == 0 or n == 0:
-        return m, n, jnp.zeros((), jnp.int32)
-    return m, n, jnp.sum(s > rtol * s[0]).astype(jnp.int32)
+    q = coordinates(q)
+    return _dof_jit(cons, q, time_scalar(t, q.dtype), params, rtol)

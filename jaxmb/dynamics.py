@@ -26,6 +26,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
 
 from . import _speed, solvers
 from ._compile import kernel
@@ -38,16 +40,18 @@ from ._validation import (
     like,
     nonnegative,
     positive_int,
+    renamed,
     time_scalar,
 )
 from .constraints import _arity as constraints_arity
-from .constraints import _rank, as_constraints
+from .constraints import as_constraints
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
 
-__all__ = ["Dynamics", "DynamicsStatus", "Simulation", "consistent_initial_state",
-           "forward_accelerations", "inverse_dynamics", "simulate", "simulate_batch"]
+__all__ = ["Accelerations", "Dynamics", "DynamicsStatus", "InitialState", "Reactions",
+           "Simulation", "consistent_initial_state", "forward_accelerations",
+           "inverse_dynamics", "simulate", "simulate_batch"]
 
 
 def _arity(fn, what, counts):
@@ -140,6 +144,99 @@ def _as_dynamics(dyn) -> Dynamics:
 
 
 # --------------------------------------------------------------------------------------------
+# results at one state
+
+
+def _reached(status):
+    """Per item: OK, or REDUNDANT (determined accelerations, minimum-norm multipliers)."""
+    return (status == DynamicsStatus.OK) | (status == DynamicsStatus.REDUNDANT)
+
+
+def _state_summary(status, what) -> str:
+    """How many of the ``what`` are OK, and the message of each other status that occurs."""
+    status = np.asarray(status).reshape(-1)
+    ok = _reached(status)
+    lines = [f"{int(ok.sum())} of {status.size} {what} ok."]
+    for s in DynamicsStatus:
+        c = int(np.sum(status == s))
+        if c and s is not DynamicsStatus.OK:
+            lines.append(f"{c} {s.name}: {s.message}")
+    return "\n".join(lines)
+
+
+class Accelerations(NamedTuple):
+    """Result of :func:`forward_accelerations`, a pytree (under ``vmap``, a batch axis first).
+
+    Attributes:
+      q_ddot: the accelerations, (n,); zero where the system is singular.
+      lam: the multipliers, (m,) (the constraint force on the coordinates is -C_q^T lam).
+      status: a :class:`DynamicsStatus` code: OK, REDUNDANT (dependent rows of C_q: lam is the
+        minimum-norm one, the accelerations are unique), SINGULAR or NONFINITE.
+    """
+
+    q_ddot: Any
+    lam: Any
+    status: Any
+
+    @property
+    def ok(self):
+        """Boolean: OK or REDUNDANT (q_ddot is determined)."""
+        return _reached(self.status)
+
+    def summary(self) -> str:
+        """A readable account of the status (eagerly: it reads the values)."""
+        return _state_summary(self.status, "states")
+
+
+class Reactions(NamedTuple):
+    """Result of :func:`inverse_dynamics`, a pytree (under ``vmap``, a batch axis first).
+
+    Attributes:
+      lam: the multipliers, (m,): minus the driving forces or torques in the rows of drivers,
+        the joint reactions in the others; zero where the equations do not hold.
+      status: a :class:`DynamicsStatus` code: OK, REDUNDANT (the minimum-norm lam),
+        INCONSISTENT (no lam gives these accelerations) or NONFINITE.
+    """
+
+    lam: Any
+    status: Any
+
+    @property
+    def ok(self):
+        """Boolean: OK or REDUNDANT (lam balances the motion)."""
+        return _reached(self.status)
+
+    def summary(self) -> str:
+        """A readable account of the status (eagerly: it reads the values)."""
+        return _state_summary(self.status, "states")
+
+
+class InitialState(NamedTuple):
+    """Result of :func:`consistent_initial_state`, a pytree (under ``vmap``, a batch axis
+    first).
+
+    Attributes:
+      q: on C(q, t) = 0 (q0 where the position solve failed), (n,).
+      q_dot: with C_dot = 0 at q, (n,).
+      status: a :class:`DynamicsStatus` code: OK, NOT_ASSEMBLED (the position solve did not
+        converge) or NONFINITE.
+    """
+
+    q: Any
+    q_dot: Any
+    status: Any
+
+    @property
+    def ok(self):
+        """Boolean: the state is on the constraints."""
+        return _reached(self.status)
+
+    def summary(self) -> str:
+        """A readable account of the status (eagerly: it reads the values)."""
+        return _state_summary(self.status, "states")
+
+
+# --------------------------------------------------------------------------------------------
 # the saddle system
 
 
@@ -184,44 +281,54 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool):
     return q_ddot, lam, status.astype(jnp.int32)
 
 
-def _is_redundant(dyn, q, t, params, redundant):
-    """The ``redundant`` option: given, or for concrete arguments whether C_q loses rank at q
-    (redundant constraints usually do everywhere); under a trace, False."""
+def _is_redundant(dyn, q, t, params, redundant) -> bool:
+    """The ``redundant`` option: given, or (None) whether C_q's structure forces dependent
+    rows: more rows than coordinates, or rows that no matching of rows to the coordinates
+    they depend on can cover (structural rank < m). Read from the program of C alone, so the
+    answer is the same eagerly and under a trace."""
     if redundant is not None:
         return bool(redundant)
-    if is_traced(q, t, params):
+    pattern = solvers.structure(dyn.constraints, q, t, params).pattern
+    m, n = pattern.shape
+    if m == 0:
         return False
-    # the rank by degrees_of_freedom's rule; where C_q is not finite at q (rank None) the run
-    # itself reports NONFINITE
-    m, _, rank = _rank(dyn.constraints, q, t, params)
-    return rank is not None and not is_traced(rank) and rank < m
+    if m > n:
+        return True
+    matched = csgraph.maximum_bipartite_matching(sparse.csr_matrix(pattern), perm_type="column")
+    return bool(np.sum(matched >= 0) < m)
 
 
-def forward_accelerations(dyn: Dynamics, q, q_dot, t=0.0, params=None, *,
-                          return_status: bool = False):
-    """Accelerations and multipliers (q_ddot, lam) at a state, from the saddle-point system.
+_NO_STATUS_FLAG = "the result carries .status (and .ok) itself"
+
+
+@renamed(return_status=_NO_STATUS_FLAG)
+def forward_accelerations(dyn: Dynamics, q, q_dot, t=0.0, params=None) -> Accelerations:
+    """Accelerations and multipliers at a state, from the saddle-point system.
 
     Args:
       dyn: a :class:`Dynamics`.
       q, q_dot: the state, shape (n,) each (on the constraints, for the result to mean the
         motion: see :func:`consistent_initial_state`).
       t: time; params: as for the constraints, mass matrix and forces.
-      return_status: also return a :class:`DynamicsStatus` code: OK, REDUNDANT (C_q has
-        dependent rows, so lam is the minimum-norm one; the accelerations are unique),
-        SINGULAR or NONFINITE.
 
     Returns:
-      ``(q_ddot (n,), lam (m,))``, or ``(q_ddot, lam, status)``. Where the system is
-      singular the values are zero (never NaN).
+      :class:`Accelerations` ``(q_ddot, lam, status)``: status OK, REDUNDANT (C_q has
+      dependent rows: lam is the minimum-norm one, the accelerations are unique), SINGULAR
+      or NONFINITE. Where the system is singular the values are zero (never NaN).
 
     Jit-compiled; works under ``jit``, ``vmap`` and ``grad``.
+
+    Example::
+
+        m = jaxmb.models.pendulum()
+        acc = jaxmb.forward_accelerations(m.dynamics, m.q0, m.q_dot0, 0.0, m.params)
+        acc.q_ddot, acc.lam, bool(acc.ok)
     """
     dyn = _as_dynamics(dyn)
     q = coordinates(q)
     q_dot = like(q_dot, q, "q_dot")
     t = time_scalar(t, q.dtype)
-    out = _forward_jit(dyn, q, q_dot, t, params)
-    return out if return_status else out[:2]
+    return Accelerations(*_forward_jit(dyn, q, q_dot, t, params))
 
 
 @kernel(static_argnames=("dyn",))
@@ -236,8 +343,8 @@ def _forward_jit(dyn, q, q_dot, t, params):
             jnp.where(redo, status2, status))
 
 
-def inverse_dynamics(dyn: Dynamics, q, q_dot, q_ddot, t=0.0, params=None, *,
-                     return_status: bool = False):
+@renamed(return_status=_NO_STATUS_FLAG)
+def inverse_dynamics(dyn: Dynamics, q, q_dot, q_ddot, t=0.0, params=None) -> Reactions:
     """The multipliers lam of a prescribed motion: C_q^T lam = Q - M q_ddot.
 
     For a kinematically driven mechanism (as many independent constraints as coordinates,
@@ -248,16 +355,22 @@ def inverse_dynamics(dyn: Dynamics, q, q_dot, q_ddot, t=0.0, params=None, *,
     for the accelerations the forces produce (else status INCONSISTENT). Redundant
     constraints get the minimum-norm lam (status REDUNDANT).
 
-    Returns ``lam`` (m,), or ``(lam, status)`` with ``return_status``. Jit-compiled; works
-    under ``jit``, ``vmap`` and ``grad``.
+    Returns :class:`Reactions` ``(lam (m,), status)``: status OK, REDUNDANT, INCONSISTENT or
+    NONFINITE. Jit-compiled; works under ``jit``, ``vmap`` and ``grad``.
+
+    Example::
+
+        m = jaxmb.models.slider_crank_dynamics()
+        run = jaxmb.kinematic_analysis(m.constraints, m.q0, jnp.linspace(0, 1, 11), m.params)
+        torque = -jax.vmap(lambda q, v, a, t: jaxmb.inverse_dynamics(
+            m.dynamics, q, v, a, t, m.params).lam)(run.q, run.q_dot, run.q_ddot, run.t)[:, -1]
     """
     dyn = _as_dynamics(dyn)
     q = coordinates(q)
     q_dot = like(q_dot, q, "q_dot")
     q_ddot = like(q_ddot, q, "q_ddot")
     t = time_scalar(t, q.dtype)
-    lam, status = _inverse_jit(dyn, q, q_dot, q_ddot, t, params)
-    return (lam, status) if return_status else lam
+    return Reactions(*_inverse_jit(dyn, q, q_dot, q_ddot, t, params))
 
 
 @kernel(static_argnames=("dyn",))
@@ -277,8 +390,8 @@ def _inverse_jit(dyn, q, q_dot, q_ddot, t, params):
     return jnp.where(finite, lam, 0.0), status
 
 
-def consistent_initial_state(dyn: Dynamics, q0, q_dot0, t=0.0, params=None, *,
-                             return_status: bool = False):
+@renamed(return_status=_NO_STATUS_FLAG)
+def consistent_initial_state(dyn: Dynamics, q0, q_dot0, t=0.0, params=None) -> InitialState:
     """A state on the constraints near (q0, q_dot0): C(q, t) = 0 and C_dot = 0.
 
     q solves C(q, t) = 0 from q0 (:func:`jaxmb.solve`; with fewer constraints than
@@ -286,8 +399,14 @@ def consistent_initial_state(dyn: Dynamics, q0, q_dot0, t=0.0, params=None, *,
     q_dot0 with its component off the constraints' tangent space removed (the nearest
     velocity, in the Euclidean norm, with C_q q_dot = -C_t).
 
-    Returns ``(q, q_dot)``, or ``(q, q_dot, status)`` with ``return_status`` (NOT_ASSEMBLED
-    when the position solve failed, NONFINITE). Works under ``jit``, ``vmap`` and ``grad``.
+    Returns :class:`InitialState` ``(q, q_dot, status)``: status OK, NOT_ASSEMBLED (the
+    position solve failed; q is q0) or NONFINITE. Works under ``jit``, ``vmap`` and ``grad``.
+
+    Example::
+
+        m = jaxmb.models.double_pendulum()
+        state = jaxmb.consistent_initial_state(m.dynamics, m.q0 + 0.01, m.q_dot0, 0.0, m.params)
+        assert state.ok   # then jaxmb.simulate(m.dynamics, state.q, state.q_dot, ...)
     """
     dyn = _as_dynamics(dyn)
     q0 = coordinates(q0, "q0")
@@ -295,8 +414,7 @@ def consistent_initial_state(dyn: Dynamics, q0, q_dot0, t=0.0, params=None, *,
     t = time_scalar(t, q0.dtype)
     cons = dyn.constraints
     sol = solve(cons, q0, t, params)
-    out = _consistent_velocity_jit(cons, q0, sol.q, sol.converged, q_dot0, t, params)
-    return out if return_status else out[:2]
+    return InitialState(*_consistent_velocity_jit(cons, q0, sol.q, sol.ok, q_dot0, t, params))
 
 
 @kernel(static_argnames=("cons",))
@@ -597,13 +715,23 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-
         q_dot).
       max_steps: the most steps (accepted or not) before giving up (status MAX_STEPS).
       redundant: solve the saddle system for the minimum-norm lam (redundant constraints,
-        C_q rank deficient). ``None``: decided from C_q's rank at q0 when the arguments are
-        concrete, False under a trace.
+        C_q rank deficient). ``None`` (the default): True where the structure of C_q forces
+        dependent rows (more rows than coordinates, or structural rank below m), else
+        False; the same eagerly and under ``jit``. Constraints that are redundant only
+        numerically (Bricard's mechanism: jaxmb.degrees_of_freedom shows it) need
+        ``redundant=True``: without it the run stops at once with status SINGULAR.
 
     Returns:
       :class:`Simulation` with ``q``, ``q_dot``, ``q_ddot`` (N, n), ``lam`` (N, m), a
       :class:`DynamicsStatus` per time and the drift; ``summary()`` reads it. Never raises
       on values: a failure stops the run with its status at the times not reached.
+
+    Example::
+
+        m = jaxmb.models.pendulum(length=1.0, angle=np.pi / 2)   # released from the horizontal
+        sim = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, np.linspace(0.0, 1.0, 21), m.params)
+        assert sim.ok.all()
+        print(sim.summary())
 
     Jit-compiled and vmappable (over initial states, times and params: each trajectory ends
     on its own; see also :func:`simulate_batch`). ``jax.grad`` (reverse mode) of any result

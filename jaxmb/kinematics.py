@@ -33,6 +33,8 @@ from ._validation import (
     coordinates,
     like,
     nonnegative,
+    removed_field,
+    renamed,
     time_scalar,
 )
 from .constraints import as_constraints
@@ -139,13 +141,14 @@ class KinematicAnalysis(NamedTuple):
     a batch axis comes first.
 
     Attributes:
-      times: the analysis times, shape ``(N,)``.
+      t: the analysis times, shape ``(N,)``.
       q, q_dot, q_ddot: positions, velocities and accelerations, shape ``(N, n)``. At a time
         whose position solve failed all three are NaN; at a converged time where C_q is
         numerically singular (``rcond < singular_tol``) ``q`` is the solution but ``q_dot`` and
         ``q_ddot`` are NaN (they are unbounded at a lock).
       status: the Newton :class:`jaxmb.Status` code of each time's position solve, ``(N,)``.
-      iterations: Newton iterations taken at each time, ``(N,)``.
+      steps: position-solve steps (Newton and Levenberg-Marquardt) taken at each time,
+        ``(N,)``.
       residual_norm: max|C| at the returned position (at the last iterate where a solve
         failed), ``(N,)``.
       rcond: reciprocal condition number of the row- and column-equilibrated C_q at each
@@ -155,22 +158,22 @@ class KinematicAnalysis(NamedTuple):
       lock_time: ``times[lock_index]``, NaN when none (scalar).
     """
 
-    times: Any
+    t: Any
     q: Any
     q_dot: Any
     q_ddot: Any
     status: Any
-    iterations: Any
+    steps: Any
     residual_norm: Any
     rcond: Any
     locked: Any
     lock_index: Any
     lock_time: Any
 
-    @property
-    def converged(self):
-        """Boolean (array): ``status == Status.CONVERGED`` at each time."""
-        return self.status == Status.CONVERGED
+    times = removed_field("KinematicAnalysis", "times", "t")
+    iterations = removed_field("KinematicAnalysis", "iterations", "steps")
+    converged = removed_field("KinematicAnalysis", "converged",
+                              "ok (converged and not locked) or status == Status.CONVERGED")
 
     @property
     def ok(self):
@@ -184,11 +187,11 @@ class KinematicAnalysis(NamedTuple):
         trajectories locked and the earliest lock.
         """
         status = np.asarray(self.status)
-        times = np.asarray(self.times)
+        times = np.asarray(self.t)
         lock_index = np.asarray(self.lock_index)
         if status.ndim == 1:
             return _summary_one(status, times, np.asarray(self.locked), int(lock_index),
-                                np.asarray(self.rcond), np.asarray(self.iterations))
+                                np.asarray(self.rcond), np.asarray(self.steps))
         status = status.reshape(-1, status.shape[-1])
         lock_index = lock_index.reshape(-1)
         times = times.reshape(-1, times.shape[-1])
@@ -213,7 +216,7 @@ def _summary_one(status, times, locked, lock_index, rcond, iterations):
     N = status.size
     ok = status == Status.CONVERGED
     lines = [f"{int(ok.sum())} of {N} position solves converged"
-             + (f" (Newton iterations per time: median {int(np.median(iterations[ok]))}, "
+             + (f" (steps per time: median {int(np.median(iterations[ok]))}, "
                 f"max {int(iterations[ok].max())})." if ok.any() else ".")]
     if lock_index < 0:
         if ok.any():
@@ -250,12 +253,12 @@ class _Carry(NamedTuple):
     has_rates: Any  # whether q_dot and q_ddot may be used for the prediction
 
 
-def _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol):
+def _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol, linear_solver):
     dtype = q0.dtype
     n = q0.shape[0]
     nan = jnp.asarray(jnp.nan, dtype)
     params_ng = jax.lax.stop_gradient(params)
-    solver = solvers.select(cons, q0, times[0], params)
+    solver = solvers.select(cons, q0, times[0], params, linear_solver)
 
     def step(carry: _Carry, t):
         t_ng = jax.lax.stop_gradient(t)
@@ -330,15 +333,19 @@ def _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol):
                              locked, lock_index, lock_time)
 
 
-@kernel(static_argnames=("cons", "opts", "predictor"))
-def _analysis_jit(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol):
+@kernel(static_argnames=("cons", "opts", "predictor", "linear_solver"))
+def _analysis_jit(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol,
+                  linear_solver):
     atol, rtol = resolve_tolerances(q0.dtype, atol, rtol)
     singular_tol = jnp.asarray(singular_tol, q0.dtype)
-    return _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol)
+    return _sweep(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol,
+                  linear_solver)
 
 
+@renamed(max_iter="use max_steps=")
 def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=None,
-                       max_iter: int | None = None, method: str = "newton", damped: bool = False,
+                       max_steps: int | None = None, method: str = "auto",
+                       damped: bool = False, linear_solver: str = "auto",
                        predictor: str = "quadratic", singular_tol=None) -> KinematicAnalysis:
     """Positions, velocities and accelerations of a driven mechanism at a sequence of times.
 
@@ -356,9 +363,10 @@ def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=No
         not be exact: the first time is solved from it, and its assembly branch is followed.
       times: 1-D array of N >= 1 times, usually increasing; steps need not be uniform.
       params: pytree passed to ``fn`` (omit for ``fn(q, t)``).
-      atol, rtol, max_iter, method, damped: passed to each time's position solve (see
-        :func:`jaxmb.solve`). The default method is "newton": each time starts from the last
-        one's solution, and a failure there means a lock, not a poor guess.
+      atol, rtol, max_steps, method, damped, linear_solver: passed to each time's position
+        solve, with the same defaults (see :func:`jaxmb.solve`). Each time starts from the
+        last one's solution, so "auto" takes Newton's steps there; a time it cannot solve is
+        a lock.
       predictor: the starting guess at each time after the first: ``"quadratic"`` (the
         default: the previous solution extrapolated with its velocity and acceleration,
         q + q_dot dt + q_ddot dt^2 / 2), ``"linear"`` (q + q_dot dt) or ``"none"`` (the
@@ -373,11 +381,18 @@ def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=No
     Returns:
       :class:`KinematicAnalysis` with ``q``, ``q_dot``, ``q_ddot`` of shape ``(N, n)``, a
       Newton ``status`` per time, and ``lock_index`` / ``lock_time``: the first time at which
-      the position solve fails (``MAX_ITERATIONS``, ``SINGULAR_JACOBIAN``, ``NONFINITE``,
+      the position solve fails (``MAX_STEPS``, ``SINGULAR_JACOBIAN``, ``NONFINITE``,
       ``LOCAL_MINIMUM``: the drivers ask for a configuration the mechanism cannot reach) or
       C_q is numerically singular. Such a lock is reported, not hidden: the locked rows hold
       NaN, and the sweep carries on from the last converged configuration (it may reassemble
       later, possibly on another branch). ``res.summary()`` explains it in words.
+
+    Example::
+
+        m = jaxmb.models.slider_crank()
+        res = jaxmb.kinematic_analysis(m.constraints, m.q0, np.linspace(0.0, 1.0, 51), m.params)
+        assert res.ok.all() and int(res.lock_index) == -1
+        res.t, res.q[:, 0], res.q_dot[:, 0]
 
     Transformations:
       * Works inside ``jax.jit``.
@@ -394,19 +409,23 @@ def kinematic_analysis(fn_or_cons, q0, times, params=None, *, atol=None, rtol=No
     """
     cons = as_constraints(fn_or_cons)
     q0 = coordinates(q0, "q0")
-    times, opts, singular_tol = _check_options(q0.dtype, times, atol, rtol, max_iter, method,
-                                               damped, predictor, singular_tol)
-    return _analysis_jit(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol)
+    times, opts, singular_tol = _check_options(q0.dtype, times, atol, rtol, max_steps, method,
+                                               damped, predictor, singular_tol, linear_solver)
+    return _analysis_jit(cons, q0, times, params, atol, rtol, opts, predictor, singular_tol,
+                         linear_solver)
 
 
-def _check_options(dtype, times, atol, rtol, max_iter, method, damped, predictor,
-                   singular_tol):
+def _check_options(dtype, times, atol, rtol, max_steps, method, damped, predictor,
+                   singular_tol, linear_solver):
     times = jnp.asarray(times)
     if times.ndim != 1 or times.shape[0] < 1:
         raise ValueError(f"times must be a 1-D array of at least one time, got shape "
                          f"{times.shape}")
     times = times.astype(dtype)
-    opts = options(atol, rtol, max_iter, damped, method)
+    opts = options(atol, rtol, max_steps, damped, method)
+    if linear_solver not in solvers.LINEAR_SOLVERS:
+        raise ValueError(f"linear_solver must be one of {solvers.LINEAR_SOLVERS}, got "
+                         f"{linear_solver!r}")
     if predictor not in _PREDICTORS:
         raise ValueError(f"predictor must be one of {_PREDICTORS}, got {predictor!r}")
     nonnegative(singular_tol=singular_tol)
@@ -416,12 +435,13 @@ def _check_options(dtype, times, atol, rtol, max_iter, method, damped, predictor
 
 
 def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,
-                  singular_tol, sequential=False):
+                  singular_tol, linear_solver, sequential=False):
     atol, rtol = resolve_tolerances(q0s.dtype, atol, rtol)
     singular_tol = jnp.asarray(singular_tol, q0s.dtype)
 
     def one(q0, p):
-        return _sweep(cons, q0, times, p, atol, rtol, opts, predictor, singular_tol)
+        return _sweep(cons, q0, times, p, atol, rtol, opts, predictor, singular_tol,
+                      linear_solver)
 
     if sequential:
         # One trajectory after another, so every LAPACK call sees one matrix: on CPU host
@@ -432,19 +452,19 @@ def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predi
     return jax.vmap(one, in_axes=(0, params_axis))(q0s, params)
 
 
-_BATCH_STATIC = ("cons", "params_axis", "opts", "predictor")
+_BATCH_STATIC = ("cons", "params_axis", "opts", "predictor", "linear_solver")
 
 
 @kernel(static_argnames=_BATCH_STATIC)
 def _analysis_batch_jit(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,
-                        singular_tol):
+                        singular_tol, linear_solver):
     return _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,
-                         singular_tol)
+                         singular_tol, linear_solver)
 
 
 @kernel(static_argnames=_BATCH_STATIC + ("mesh",))
 def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rtol, opts,
-                          predictor, singular_tol):
+                          predictor, singular_tol, linear_solver):
     from jax.sharding import PartitionSpec as P
 
     lead = P(BATCH_AXIS)
@@ -455,16 +475,17 @@ def _analysis_sharded_jit(cons, mesh, q0s, times, params, params_axis, atol, rto
 
     def local(q0s_, params_):
         return _batch_sweeps(cons, q0s_, times, params_, params_axis, atol, rtol, opts,
-                             predictor, singular_tol, sequential)
+                             predictor, singular_tol, linear_solver, sequential)
 
     return jax.shard_map(local, mesh=mesh, in_specs=(lead, p_spec), out_specs=lead,
                          check_vma=False)(q0s, params)
 
 
+@renamed(max_iter="use max_steps=")
 def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_params=False,
                              devices=None, atol=None, rtol=None,
-                             max_iter: int | None = None, method: str = "newton",
-                             damped: bool = False,
+                             max_steps: int | None = None, method: str = "auto",
+                             damped: bool = False, linear_solver: str = "auto",
                              predictor: str = "quadratic",
                              singular_tol=None) -> KinematicAnalysis:
     """:func:`kinematic_analysis` of many trajectories at once, optionally over several devices.
@@ -492,10 +513,10 @@ def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_param
     mesh, out_sharding = resolve_devices(devices, q0s)
     q0s = jnp.asarray(batch_of_coordinates(q0s))
     B = q0s.shape[0]
-    times, opts, singular_tol = _check_options(q0s.dtype, times, atol, rtol, max_iter, method,
-                                               damped, predictor, singular_tol)
+    times, opts, singular_tol = _check_options(q0s.dtype, times, atol, rtol, max_steps, method,
+                                               damped, predictor, singular_tol, linear_solver)
     params_axis = batch_params_axis(params, B, batch_params)
-    opts = (atol, rtol, opts, predictor, singular_tol)
+    opts = (atol, rtol, opts, predictor, singular_tol, linear_solver)
     if mesh is None:
         return _analysis_batch_jit(cons, q0s, times, params, params_axis, *opts)
 

@@ -14,9 +14,9 @@ def assert_agrees_with_lu(cons, t, params, got, lu, nonfinite):
     chaotic guesses."""
     np.testing.assert_array_equal(np.asarray(got.status), np.asarray(lu.status))
     assert int(got.status[nonfinite]) == Status.NONFINITE
-    ok = np.asarray(got.converged)
+    ok = np.asarray(got.ok)
     assert ok.mean() > 0.95
-    same_iterations = np.asarray(got.iterations) == np.asarray(lu.iterations)
+    same_iterations = np.asarray(got.steps) == np.asarray(lu.steps)
     assert np.mean(same_iterations) > 0.98
     res = jax.vmap(lambda q: cons(q, t, params))(got.q[ok])
     assert float(jnp.max(jnp.abs(res))) < 1e-12
@@ -35,7 +35,7 @@ def assert_single_solve_and_gradient(model, q0, t, name, solver):
 
     p0 = float(model.params[name])
     a, b = solved(p0, solver), solved(p0, "lu")
-    assert int(a.status) == Status.CONVERGED and int(a.iterations) == int(b.iterations)
+    assert int(a.status) == Status.CONVERGED and int(a.steps) == int(b.steps)
     np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), atol=1e-12)
     grad = jax.jacfwd(lambda p: solved(p, solver).q)(p0)
     h = 1e-6

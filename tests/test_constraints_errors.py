@@ -345,8 +345,8 @@ def test_dof_of_the_seed_system():
     dof = jaxmb.degrees_of_freedom(SEED3.constraints, Q3)
     assert isinstance(dof, DegreesOfFreedom)
     assert dof == (3, 3, 0) and (dof.dof, dof.rank, dof.redundant) == (3, 3, 0)
-    d, r, red = dof  # unpacks as a 3-tuple
-    assert all(type(v) is int for v in (d, r, red))
+    d, r, red = dof  # unpacks as a 3-tuple of int32 scalars, as under jit
+    assert all(jnp.shape(v) == () and jnp.result_type(v) == jnp.int32 for v in (d, r, red))
 
 
 def test_dof_with_a_redundant_equation():
@@ -375,15 +375,19 @@ def test_dof_threshold_follows_the_dtype():
 def test_dof_under_jit_and_vmap():
     cons = jaxmb.Constraints(circle)
     out = jax.jit(jaxmb.degrees_of_freedom, static_argnums=0)(cons, Q2, 0.0)
+    eager = jaxmb.degrees_of_freedom(cons, Q2, 0.0)
     assert tuple(int(v) for v in out) == (0, 2, 0)
+    assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(eager)
+    assert all(a.dtype == b.dtype and a.shape == b.shape for a, b in zip(out, eager, strict=True))
     qs = np.array([[0.6, 0.8], [1.0, 0.0], [0.0, 0.0]])  # at the origin C_q = [[0, 0], [0, 1]]
     out = jax.vmap(lambda q: jaxmb.degrees_of_freedom(cons, q, 0.0))(qs)
     np.testing.assert_array_equal(out.rank, [2, 2, 1])
     np.testing.assert_array_equal(out.dof, [0, 0, 1])
 
 
-def test_dof_rejects_a_non_finite_jacobian():
+def test_dof_of_a_non_finite_jacobian_is_minus_one_eagerly_and_under_jit():
     q = Q3.copy()
     q[2] = 0.0
-    with pytest.raises(ValueError, match=r"C_q of seed_task3 is not finite at q.*check"):
-        jaxmb.degrees_of_freedom(SEED3.constraints, q)
+    eager = jaxmb.degrees_of_freedom(SEED3.constraints, q)
+    jitted = jax.jit(lambda q_: jaxmb.degrees_of_freedom(SEED3.constraints, q_))(q)
+    assert eager == jitted == (-1, -1, -1)

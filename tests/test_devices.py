@@ -48,7 +48,7 @@ def _every_function(q, t):
 def _same(a, b, rtol=1e-13):
     """Statuses and iteration counts equal; q equal to a few units of rounding."""
     np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-    np.testing.assert_array_equal(np.asarray(a.iterations), np.asarray(b.iterations))
+    np.testing.assert_array_equal(np.asarray(a.steps), np.asarray(b.steps))
     np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), rtol=rtol, atol=rtol)
 
 
@@ -118,7 +118,7 @@ def test_every_device_off_gives_the_same_sweeps_and_simulations(monkeypatch):
     on, off = _both(monkeypatch, "all", lambda: jaxmb.kinematic_analysis(
         sc.constraints, sc.q0, times, sc.params))
     np.testing.assert_array_equal(np.asarray(on.status), np.asarray(off.status))
-    np.testing.assert_array_equal(np.asarray(on.iterations), np.asarray(off.iterations))
+    np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(off.steps))
     for a, b in ((on.q, off.q), (on.q_dot, off.q_dot), (on.q_ddot, off.q_ddot)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
     p = jaxmb.models.pendulum()

@@ -11,8 +11,10 @@ from __future__ import annotations
 import inspect
 import pathlib
 import re
+import textwrap
 
 import jax
+import numpy as np
 import pytest
 
 import jaxmb
@@ -79,3 +81,31 @@ def test_nav_lists_every_page():
     pages = [str(p.relative_to(DOCS)) for p in DOCS.rglob("*.md") if "_ext" not in p.parts]
     unlisted = [p for p in pages if p not in nav]
     assert not unlisted, f"pages missing from mkdocs.yml's nav: {unlisted}"
+
+
+def _docstring_examples():
+    """(name, code) of each ``Example::`` block in the docstrings of the public names: the
+    indented lines after it."""
+    found = []
+    for full in _public_names():
+        module, _, name = full.rpartition(".")
+        doc = inspect.getdoc(getattr(jaxmb if module == "jaxmb" else rotations, name)) or ""
+        for block in re.findall(r"Example::\n\n((?:(?: {4}.*)?\n)+)", doc + "\n"):
+            found.append((full, textwrap.dedent(block)))
+    return found
+
+
+EXAMPLES = _docstring_examples()
+
+
+def test_docstring_examples_run():
+    """Every docstring example runs as written (one namespace per example)."""
+    assert len(EXAMPLES) >= 8
+    jax.config.update("jax_enable_x64", True)
+    for full, code in EXAMPLES:
+        namespace = {"jax": jax, "jnp": jax.numpy, "np": np, "jaxmb": jaxmb, "rot": rotations}
+        try:
+            exec(compile(code, f"{full} docstring", "exec"), namespace)
+        except Exception as e:
+            raise AssertionError(f"the example of {full} failed: {type(e).__name__}: {e}"
+                                 f"\n---\n{code}") from e

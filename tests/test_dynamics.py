@@ -23,9 +23,12 @@ def test_forward_accelerations_of_a_pendulum_and_its_reaction():
     m = models.pendulum(length=1.3, mass=2.0, angle=0.7)
     L, M, g = 1.3, 2.0, m.params["g"]
     q, q_dot = m.q0, np.array([0.9 * L * np.cos(0.7), 0.9 * L * np.sin(0.7), 0.9])  # 0.9 rad/s
-    q_ddot, lam, status = jaxmb.forward_accelerations(m.dynamics, q, q_dot, 0.0, m.params,
-                                                      return_status=True)
-    assert int(status) == DynamicsStatus.OK
+    acc = jaxmb.forward_accelerations(m.dynamics, q, q_dot, 0.0, m.params)
+    assert isinstance(acc, jaxmb.Accelerations) and bool(acc.ok)
+    q_ddot, lam, status = acc
+    assert int(status) == DynamicsStatus.OK and "1 of 1 states ok" in acc.summary()
+    with pytest.raises(TypeError, match="no longer takes return_status=.*status"):
+        jaxmb.forward_accelerations(m.dynamics, q, q_dot, 0.0, m.params, return_status=True)
     # theta'' = -g / L sin(angle); the rod's pull on the bob, m (g cos(angle) + L w^2), is the
     # constraint force -C_q^T lam on the bob's x, y
     np.testing.assert_allclose(float(q_ddot[2]), -g / L * np.sin(0.7), rtol=1e-12)
@@ -45,19 +48,19 @@ def test_saddle_statuses_redundant_singular_nonfinite():
         return jnp.concatenate([c, c])
 
     twice = jaxmb.Dynamics(doubled, base.mass_matrix, base.forces)
-    a, lam, status = jaxmb.forward_accelerations(twice, m.q0, m.q_dot0, 0.0, m.params,
-                                                 return_status=True)
+    a, lam, status = jaxmb.forward_accelerations(twice, m.q0, m.q_dot0, 0.0, m.params)
     want = jaxmb.forward_accelerations(base, m.q0, m.q_dot0, 0.0, m.params)
     assert int(status) == DynamicsStatus.REDUNDANT
     np.testing.assert_allclose(np.asarray(a), np.asarray(want[0]), atol=1e-12)
     np.testing.assert_allclose(np.asarray(lam), np.concatenate([want[1], want[1]]) / 2,
                                atol=1e-12)  # the minimum-norm split between the two copies
     massless = jaxmb.Dynamics(m.constraints, lambda q, p: jnp.zeros((3, 3)), base.forces)
-    assert int(jaxmb.forward_accelerations(massless, m.q0, m.q_dot0, 0.0, m.params,
-                                           return_status=True)[2]) == DynamicsStatus.SINGULAR
+    singular = jaxmb.forward_accelerations(massless, m.q0, m.q_dot0, 0.0, m.params)
+    assert int(singular.status) == DynamicsStatus.SINGULAR and not bool(singular.ok)
+    assert "SINGULAR" in singular.summary()
     bad = dict(m.params, g=np.nan)
-    out = jaxmb.forward_accelerations(base, m.q0, m.q_dot0, 0.0, bad, return_status=True)
-    assert int(out[2]) == DynamicsStatus.NONFINITE and np.isfinite(np.asarray(out[0])).all()
+    out = jaxmb.forward_accelerations(base, m.q0, m.q_dot0, 0.0, bad)
+    assert int(out.status) == DynamicsStatus.NONFINITE and np.isfinite(np.asarray(out.q_ddot)).all()
 
 
 def test_forward_and_inverse_dynamics_under_jit_vmap_and_grad():
@@ -65,17 +68,20 @@ def test_forward_and_inverse_dynamics_under_jit_vmap_and_grad():
     dyn = m.dynamics
     qs = np.stack([m.q0, models.double_pendulum(angles=(0.2, -0.5)).q0])
     q_dots = np.zeros_like(qs)
-    q_ddot, lam = jax.jit(jax.vmap(lambda q, v: jaxmb.forward_accelerations(
+    q_ddot, lam, status = jax.jit(jax.vmap(lambda q, v: jaxmb.forward_accelerations(
         dyn, q, v, 0.0, m.params)))(qs, q_dots)
+    assert (np.asarray(status) == DynamicsStatus.OK).all()
     for k in range(2):
         single = jaxmb.forward_accelerations(dyn, qs[k], q_dots[k], 0.0, m.params)
         np.testing.assert_allclose(np.asarray(q_ddot[k]), np.asarray(single[0]), atol=1e-13)
     back = jax.vmap(lambda q, v, a: jaxmb.inverse_dynamics(dyn, q, v, a, 0.0, m.params))(
         qs, q_dots, q_ddot)
-    np.testing.assert_allclose(np.asarray(back), np.asarray(lam), atol=1e-10)
+    assert isinstance(back, jaxmb.Reactions) and np.asarray(back.ok).all()
+    np.testing.assert_allclose(np.asarray(back.lam), np.asarray(lam), atol=1e-10)
 
     def energy_rate(g):  # d(theta1'')/dg by autodiff against central differences
-        return jaxmb.forward_accelerations(dyn, qs[0], q_dots[0], 0.0, dict(m.params, g=g))[0][2]
+        return jaxmb.forward_accelerations(dyn, qs[0], q_dots[0], 0.0,
+                                           dict(m.params, g=g)).q_ddot[2]
 
     h = 1e-6
     fd = (energy_rate(9.81 + h) - energy_rate(9.81 - h)) / (2 * h)
@@ -92,8 +98,7 @@ def test_inverse_dynamics_of_the_driven_slider_crank():
     kin = jaxmb.kinematic_analysis(m.constraints, m.q0, times, p)
     assert not np.asarray(kin.locked).any()
     lam, status = jax.vmap(lambda q, v, a, t: jaxmb.inverse_dynamics(
-        m.dynamics, q, v, a, t, p, return_status=True))(kin.q, kin.q_dot, kin.q_ddot,
-                                                        jnp.asarray(times))
+        m.dynamics, q, v, a, t, p))(kin.q, kin.q_dot, kin.q_ddot, kin.t)
     assert (np.asarray(status) == DynamicsStatus.OK).all()
     torque = -np.asarray(lam)[:, -1]
 
@@ -135,16 +140,18 @@ def test_inverse_dynamics_of_the_driven_slider_crank():
 def test_consistent_initial_state():
     m = models.double_pendulum(angles=(0.5, -0.4))
     q0 = m.q0 + 0.05 * np.random.default_rng(0).normal(size=6)
-    q, v, status = jaxmb.consistent_initial_state(m.dynamics, q0, np.ones(6), 0.0, m.params,
-                                                  return_status=True)
+    state = jaxmb.consistent_initial_state(m.dynamics, q0, np.ones(6), 0.0, m.params)
+    assert isinstance(state, jaxmb.InitialState) and bool(state.ok)
+    q, v, status = state
     cons = m.constraints
     assert int(status) == DynamicsStatus.OK
     assert np.abs(np.asarray(cons(q, 0.0, m.params))).max() < 1e-13
     assert np.abs(np.asarray(cons.C_dot(q, v, 0.0, m.params))).max() < 1e-13
     assert np.abs(np.asarray(q) - q0).max() < 0.2
     far = jaxmb.consistent_initial_state(m.dynamics, np.full(6, np.nan), np.ones(6), 0.0,
-                                         m.params, return_status=True)
-    assert int(far[2]) != DynamicsStatus.OK
+                                         m.params)
+    assert int(far.status) != DynamicsStatus.OK and not bool(far.ok)
+    assert "0 of 1 states ok" in far.summary()
 
 
 # ---------------------------------------------------------------------------- simulation
@@ -372,11 +379,10 @@ def test_a_free_body_without_constraints():
     mech.add_body("bob", x=1.0, mass=2.0, inertia=0.5)
     model = mech.to_model({}, q0=[1.0, 0.0, 0.0])
     sol = jaxmb.solve(model.constraints, model.q0)
-    assert int(sol.status) == jaxmb.Status.CONVERGED and int(sol.iterations) == 0
+    assert int(sol.status) == jaxmb.Status.CONVERGED and int(sol.steps) == 0
     batch = jaxmb.solve_batch(model.constraints, np.ones((5, 3)))
     assert np.all(np.asarray(batch.status) == jaxmb.Status.CONVERGED)
-    q, q_dot, status = jaxmb.consistent_initial_state(model.dynamics, model.q0, [0.0, 0.0, 0.3],
-                                                      return_status=True)
+    q, q_dot, status = jaxmb.consistent_initial_state(model.dynamics, model.q0, [0.0, 0.0, 0.3])
     np.testing.assert_array_equal(np.asarray(q), model.q0)
     np.testing.assert_array_equal(np.asarray(q_dot), [0.0, 0.0, 0.3])
     assert int(status) == DynamicsStatus.OK

@@ -63,8 +63,25 @@ def test_slider_crank_full_turn_matches_closed_form(slider_crank_turn):
     np.testing.assert_allclose(res.q_dot, v, rtol=0, atol=TOL)
     np.testing.assert_allclose(res.q_ddot, a, rtol=0, atol=TOL)
     # warm starts with the quadratic predictor: a couple of Newton iterations per time
-    assert int(np.max(res.iterations[1:])) <= 3
+    assert int(np.max(res.steps[1:])) <= 3
     assert "181 of 181 position solves converged" in res.summary()
+
+
+def test_options_are_those_of_solve_and_newton_gives_the_same_sweep(slider_crank_turn):
+    """The default method is "auto", as solve's: each time starts from the last solution, so
+    where Newton converges it takes Newton's steps; any linear_solver gives the same motion."""
+    m, res = slider_crank_turn
+    newton = jaxmb.kinematic_analysis(m.constraints, m.q0, TIMES_TURN, m.params, method="newton",
+                                      linear_solver="lu")
+    np.testing.assert_array_equal(np.asarray(newton.steps), np.asarray(res.steps))
+    np.testing.assert_allclose(np.asarray(newton.q), np.asarray(res.q), rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(np.asarray(newton.t), TIMES_TURN)
+    with pytest.raises(AttributeError, match="KinematicAnalysis.times was renamed: use t"):
+        res.times  # noqa: B018
+    with pytest.raises(TypeError, match="use max_steps="):
+        jaxmb.kinematic_analysis(m.constraints, m.q0, TIMES_TURN, m.params, max_iter=3)
+    with pytest.raises(ValueError, match="linear_solver must be one of"):
+        jaxmb.kinematic_analysis(m.constraints, m.q0, TIMES_TURN, m.params, linear_solver="qr")
 
 
 def test_slider_velocity_closed_form_formula(slider_crank_turn):
@@ -138,7 +155,7 @@ def test_redundant_constraints_solved_by_least_squares():
     res = jaxmb.kinematic_analysis(m.constraints, m.q0, times, m.params)
     ref = models.four_bar(redundant=False)
     res_ref = jaxmb.kinematic_analysis(ref.constraints, ref.q0, times, ref.params)
-    assert np.all(np.asarray(res.converged))
+    assert np.all(np.asarray(res.status) == jaxmb.Status.CONVERGED)
     for a, b in ((res.q, res_ref.q), (res.q_dot, res_ref.q_dot), (res.q_ddot, res_ref.q_ddot)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-11)
     assert np.all(np.asarray(res.rcond) > 1e-3)
@@ -182,7 +199,7 @@ def test_non_grashof_four_bar_locks_at_the_closed_form_angle():
     res = jaxmb.kinematic_analysis(m.constraints, m.q0, times, m.params)
     first = int(np.searchsorted(times, t_lock))
     assert int(res.lock_index) == first, (t_lock, float(res.lock_time))
-    assert np.all(np.asarray(res.converged)[:first])
+    assert np.all((np.asarray(res.status) == jaxmb.Status.CONVERGED)[:first])
 
 
 def test_lock_at_a_sample_exactly_on_the_toggle():
@@ -279,15 +296,15 @@ def test_plain_warm_start_gives_the_same_trajectory(slider_crank_turn):
     np.testing.assert_allclose(plain.q, res.q, rtol=0, atol=1e-13)
     np.testing.assert_allclose(plain.q_ddot, res.q_ddot, rtol=0, atol=1e-12)
     # the extrapolated guesses save Newton iterations
-    assert int(np.sum(res.iterations)) < int(np.sum(plain.iterations))
+    assert int(np.sum(res.steps)) < int(np.sum(plain.steps))
 
 
 def test_float32_follows_the_input_dtype():
     m = models.slider_crank()
     times = np.linspace(0.0, 1.0, 11)
     res = jaxmb.kinematic_analysis(m.constraints, m.q0.astype(np.float32), times, m.params)
-    assert res.q.dtype == res.q_dot.dtype == res.times.dtype == jnp.float32
-    assert np.all(np.asarray(res.converged)) and int(res.lock_index) == -1
+    assert res.q.dtype == res.q_dot.dtype == res.t.dtype == jnp.float32
+    assert np.all(np.asarray(res.status) == jaxmb.Status.CONVERGED) and int(res.lock_index) == -1
     ref = models.slider_crank_closed_form(OMEGA * times, CRANK, ROD)
     np.testing.assert_allclose(res.q, ref, atol=1e-5)
 
@@ -308,7 +325,7 @@ def test_time_independent_system_and_single_time():
     (dict(times=np.zeros(0)), "times must be a 1-D array"),
     (dict(q0=np.zeros((2, 9))), r"q0 must be a 1-D array of shape \(n,\)"),
     (dict(predictor="cubic"), "predictor must be one of"),
-    (dict(max_iter=-1), "max_iter"),
+    (dict(max_steps=-1), "max_steps"),
     (dict(singular_tol=-1.0), "singular_tol"),
 ])
 def test_bad_arguments_raise(kwargs, match):

@@ -149,7 +149,7 @@ def test_coordinate_and_distance_drivers():
                                     f=lambda t: 1.2 + 0.2 * t))
     t = 0.7
     sol = jaxmb.solve(mech.constraints, np.array([0.5, 0.2, 0.3]), t)
-    assert sol.converged
+    assert sol.ok
     x, y, th = np.asarray(sol.q)
     assert abs(x - np.sin(t)) < 1e-13 and abs(y - 0.25) < 1e-13
     assert abs(np.hypot(x + np.cos(th), y + np.sin(th)) - (1.2 + 0.2 * t)) < 1e-12
@@ -293,7 +293,7 @@ def _slider_x(t):
 def test_spatial_slider_crank_matches_closed_form(spatial_turn):
     m, res = spatial_turn
     assert m.constraints(m.q0, 0.0, m.params).shape == (21,)
-    assert np.all(np.asarray(res.converged)) and int(res.lock_index) == -1
+    assert np.all(np.asarray(res.status) == jaxmb.Status.CONVERGED) and int(res.lock_index) == -1
     names = m.coordinate_names
     i = names.index("x_slider")
     t = jnp.asarray(SP_TIMES)
@@ -381,7 +381,7 @@ def test_model_from_mechanism_and_guesses():
     assert model.description == "a pendulum" and model.params is None
     assert mech.index("e3_link") == 6
     sol = jaxmb.solve(model.constraints, model.q0, 0.0)
-    assert sol.converged
+    assert sol.ok
     np.testing.assert_allclose(sol.q[:3], [0.0, 0.0, -0.5], atol=1e-13)
     assert mech.equation_names[-1] == "normalisation(link)"
     assert mech.constraints is mech.constraints  # cached: jit caches hold

@@ -30,18 +30,18 @@ def test_globalised_methods_converge_where_newton_does_not():
     q0s = _poor_guesses(m, 600, 4.0)
     got = {meth: jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method=meth)
            for meth in ("newton", "auto", "lm")}
-    frac = {k: float(np.mean(np.asarray(s.converged))) for k, s in got.items()}
+    frac = {k: float(np.mean(np.asarray(s.ok))) for k, s in got.items()}
     assert frac["newton"] < 0.9 and frac["auto"] > 0.99 and frac["lm"] > 0.99
     for s in got.values():  # a CONVERGED guess is a root, whichever method found it
-        ok = np.asarray(s.converged)
+        ok = np.asarray(s.ok)
         assert (_residual(m, np.asarray(s.q)[ok]) < 1e-10).all()
     # "auto" is "newton", step for step, on the guesses Newton solves before "auto" would hand
     # them over (16 steps without progress, or 25 in all)
     newton, auto = got["newton"], got["auto"]
-    same = np.asarray(newton.converged) & (np.asarray(newton.iterations) <= 16)
+    same = np.asarray(newton.ok) & (np.asarray(newton.steps) <= 16)
     assert same.mean() > 0.7
-    np.testing.assert_array_equal(np.asarray(auto.iterations)[same],
-                                  np.asarray(newton.iterations)[same])
+    np.testing.assert_array_equal(np.asarray(auto.steps)[same],
+                                  np.asarray(newton.steps)[same])
     np.testing.assert_array_equal(np.asarray(auto.q)[same], np.asarray(newton.q)[same])
 
 
@@ -76,7 +76,7 @@ def test_unique_solutions_finds_every_assembly_mode():
     fn, modes = _dyad_on_four_bar()
     q0s = np.random.default_rng(3).uniform(-5, 5, (4000, 4))
     sols = jaxmb.solve_batch(fn, q0s)
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6)
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6)
     assert len(counts) == 4
     for mode in modes:
         assert np.min(np.max(np.abs(configs - mode), axis=1)) < 1e-10
@@ -86,8 +86,8 @@ def test_unique_solutions_finds_every_assembly_mode():
     theta = m.params["theta0"] + m.params["omega"] * t
     lengths = [m.params[k] for k in ("crank", "coupler", "rocker", "ground")]
     sols = jaxmb.solve_batch(m.constraints, _poor_guesses(m, 2000, 4.0, seed=7), t, m.params)
-    assert np.asarray(sols.converged).mean() > 0.99
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[2, 5, 8])
+    assert np.asarray(sols.ok).mean() > 0.99
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[2, 5, 8])
     assert len(counts) == 2
     wrap = lambda d: np.where(np.arange(9) % 3 == 2, (d + np.pi) % (2 * np.pi) - np.pi, d)  # noqa: E731
     for mode in ("open", "crossed"):
@@ -108,13 +108,13 @@ def test_a_mechanism_that_cannot_close_stops_at_a_local_minimum_early():
         assert (status == Status.LOCAL_MINIMUM).mean() > 0.95, np.bincount(status)
         assert not (status == Status.CONVERGED).any()
         if method == "lm":  # far fewer than the 100 it may take
-            assert np.percentile(np.asarray(sols.iterations), 90) <= 30
+            assert np.percentile(np.asarray(sols.steps), 90) <= 30
     one = jaxmb.solve(m.constraints, m.q0, 0.0, params, method="lm")
-    assert int(one.status) == Status.LOCAL_MINIMUM and int(one.iterations) <= 30
+    assert int(one.status) == Status.LOCAL_MINIMUM and int(one.steps) <= 30
     assert "LOCAL_MINIMUM" in sols.summary() and "may not assemble" in sols.summary()
-    # plain Newton has no such test: it runs to max_iter
+    # plain Newton has no such test: it runs to max_steps
     newton = jaxmb.solve(m.constraints, m.q0, 0.0, params, method="newton")
-    assert int(newton.status) == Status.MAX_ITERATIONS and int(newton.iterations) == 50
+    assert int(newton.status) == Status.MAX_STEPS and int(newton.steps) == 50
 
 
 def test_a_stationary_point_is_a_local_minimum_only_where_c_curves_upward():
@@ -157,14 +157,14 @@ def test_bad_guesses_fail_alone_and_chunks_do_not_change_results(method):
     assert int(ref.status[5]) == Status.NONFINITE
     other = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method=method, chunk_size=64)
     np.testing.assert_array_equal(np.asarray(other.status), np.asarray(ref.status))
-    np.testing.assert_array_equal(np.asarray(other.iterations), np.asarray(ref.iterations))
-    ok = np.asarray(ref.converged)
+    np.testing.assert_array_equal(np.asarray(other.steps), np.asarray(ref.steps))
+    ok = np.asarray(ref.ok)
     np.testing.assert_allclose(np.asarray(other.q)[ok], np.asarray(ref.q)[ok], atol=1e-10)
     # each good guess as its own single solve ends the same way
     for i in (0, 1, 2, 3):
         one = jaxmb.solve(m.constraints, q0s[i], 0.0, m.params, method=method)
         assert int(one.status) == int(ref.status[i])
-        assert int(one.iterations) == int(ref.iterations[i])
+        assert int(one.steps) == int(ref.steps[i])
         if int(one.status) == Status.CONVERGED:
             np.testing.assert_allclose(np.asarray(one.q), np.asarray(ref.q[i]), atol=1e-10)
 
@@ -173,12 +173,12 @@ def test_max_iter_defaults_and_limits():
     m = jaxmb.models.andrews_squeezer()
     q0s = _poor_guesses(m, 200, np.pi)
     newton = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method="newton")
-    assert int(np.max(newton.iterations)) == 50
+    assert int(np.max(newton.steps)) == 50
     auto = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
-    assert int(np.max(auto.iterations)) <= 100
-    short = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method="lm", max_iter=5)
-    assert int(np.max(short.iterations)) <= 5
-    assert (np.asarray(short.status) == Status.MAX_ITERATIONS).any()
+    assert int(np.max(auto.steps)) <= 100
+    short = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method="lm", max_steps=5)
+    assert int(np.max(short.steps)) <= 5
+    assert (np.asarray(short.status) == Status.MAX_STEPS).any()
     with pytest.raises(ValueError, match="method must be one of"):
         jaxmb.solve(m.constraints, m.q0, 0.0, m.params, method="dogleg")
 
@@ -188,7 +188,7 @@ def test_float32_levenberg_marquardt_converges_to_float32_accuracy():
     q0s = _poor_guesses(m, 300, 4.0).astype(np.float32)
     sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, method="lm")
     assert sols.q.dtype == jnp.float32
-    ok = np.asarray(sols.converged)
+    ok = np.asarray(sols.ok)
     assert ok.mean() > 0.95
     assert (_residual(m, np.asarray(sols.q, np.float64)[ok]) < 1e-4).all()
 
@@ -216,5 +216,5 @@ def test_methods_under_jit_vmap_and_grad(method):
     traced = jax.jit(lambda q: jaxmb.solve_batch(fb.constraints, q, 0.0, fb.params,
                                                  method=method))(q0s)
     np.testing.assert_array_equal(np.asarray(traced.status), np.asarray(host.status))
-    ok = np.asarray(host.converged)
+    ok = np.asarray(host.ok)
     np.testing.assert_allclose(np.asarray(traced.q)[ok], np.asarray(host.q)[ok], atol=1e-10)

@@ -32,15 +32,15 @@ def _assert_good_unaffected(fn, good, sols_batch, params=None, method="auto"):
         single = jaxmb.solve(fn, q0, params=params, method=method)
         assert int(sols_batch.status[i]) == int(single.status)
         np.testing.assert_array_equal(np.asarray(sols_batch.q[i]), np.asarray(single.q))
-        assert int(sols_batch.iterations[i]) == int(single.iterations)
+        assert int(sols_batch.steps[i]) == int(single.steps)
 
 
 def test_max_iterations_in_a_batch_of_good_guesses():
     q0s = np.array([[-2.0], [0.0], [-1.5], [-3.0]])  # 0.0 cycles forever
-    sols = jaxmb.solve_batch(cubic, q0s, max_iter=30, method="newton")
+    sols = jaxmb.solve_batch(cubic, q0s, max_steps=30, method="newton")
     status = np.asarray(sols.status)
-    assert status[1] == Status.MAX_ITERATIONS
-    assert int(sols.iterations[1]) == 30
+    assert status[1] == Status.MAX_STEPS
+    assert int(sols.steps[1]) == 30
     assert np.isfinite(np.asarray(sols.q[1])).all()
     for i in (0, 2, 3):
         assert status[i] == Status.CONVERGED
@@ -54,7 +54,7 @@ def test_nonfinite_q0_and_out_of_domain_guess():
     status = np.asarray(sols.status)
     assert list(status) == [Status.CONVERGED, Status.NONFINITE, Status.NONFINITE,
                             Status.NONFINITE, Status.CONVERGED]
-    assert not np.asarray(sols.converged)[[1, 2, 3]].any()
+    assert not np.asarray(sols.ok)[[1, 2, 3]].any()
     # the out-of-domain guess keeps its last finite iterate (here q0 itself)
     assert float(sols.q[2, 0]) == -1.0
     assert np.isinf(float(sols.residual_norm[2]))
@@ -103,7 +103,7 @@ def test_badly_scaled_regular_jacobian_is_not_singular():
 def test_zero_iterations_when_q0_solves():
     m = jaxmb.models.slider_crank()
     sol = jaxmb.solve(m.constraints, m.q0, 0.0, m.params)
-    assert int(sol.status) == Status.CONVERGED and int(sol.iterations) == 0
+    assert int(sol.status) == Status.CONVERGED and int(sol.steps) == 0
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
@@ -126,7 +126,7 @@ def test_float32_batch_converges():
     q0s = np.column_stack([rng.uniform(1, 10, 500), rng.uniform(0.2, 1.3, 500)]).astype(np.float32)
     sols = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
     assert sols.q.dtype == jnp.float32
-    ok = np.asarray(sols.converged)
+    ok = np.asarray(sols.ok)
     assert ok.mean() > 0.95
     np.testing.assert_allclose(np.abs(np.asarray(sols.q)[ok, 0]), 5.0, atol=1e-5)
 
@@ -140,8 +140,8 @@ def test_four_bar_both_assembly_modes_from_random_guesses():
     rng = np.random.default_rng(7)
     q0s = rng.uniform(-4, 4, (4000, 9))
     sols = jaxmb.solve_batch(m.constraints, q0s, t, m.params, method="newton", damped=True)
-    assert np.asarray(sols.converged).mean() > 0.8
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[2, 5, 8])
+    assert np.asarray(sols.ok).mean() > 0.8
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[2, 5, 8])
     assert len(counts) == 2
     wrap = lambda d: np.where(np.arange(9) % 3 == 2, (d + np.pi) % (2 * np.pi) - np.pi, d)  # noqa: E731
     for mode, q_exact in exact.items():
@@ -159,7 +159,7 @@ def test_redundant_four_bar_solves_by_least_squares():
     rng = np.random.default_rng(1)
     q0s = exact + 0.1 * rng.normal(size=(64, 9))
     sols = jaxmb.solve_batch(m.constraints, q0s, t, m.params)
-    assert np.asarray(sols.converged).all()
+    assert np.asarray(sols.ok).all()
     np.testing.assert_allclose(np.asarray(sols.q), np.broadcast_to(exact, (64, 9)), atol=TOL64)
 
 
@@ -175,7 +175,7 @@ def test_underdetermined_system_takes_minimum_norm_steps():
 def test_inconsistent_rank_deficient_system_is_singular():
     f = lambda q, t: jnp.stack([q[0] + q[1] - 1.0, q[0] + q[1] - 2.0, q[0] - q[1]])  # noqa: E731
     # m = 3 > n = 2, rank 2: least squares fits but never zeroes C -> not converged
-    sol = jaxmb.solve(f, jnp.zeros(2), max_iter=5)
+    sol = jaxmb.solve(f, jnp.zeros(2), max_steps=5)
     assert int(sol.status) != Status.CONVERGED
     g = lambda q, t: jnp.stack([q[0] + q[1] - 1.0, q[0] + q[1] - 2.0])  # noqa: E731
     sol = jaxmb.solve(g, jnp.zeros(2), method="newton")
@@ -185,9 +185,9 @@ def test_inconsistent_rank_deficient_system_is_singular():
 
 
 def test_damped_newton_rescues_the_cubic_cycle():
-    plain = jaxmb.solve(cubic, jnp.array([0.0]), max_iter=50, method="newton")
-    damped = jaxmb.solve(cubic, jnp.array([0.0]), max_iter=50, method="newton", damped=True)
-    assert int(plain.status) == Status.MAX_ITERATIONS
+    plain = jaxmb.solve(cubic, jnp.array([0.0]), max_steps=50, method="newton")
+    damped = jaxmb.solve(cubic, jnp.array([0.0]), max_steps=50, method="newton", damped=True)
+    assert int(plain.status) == Status.MAX_STEPS
     assert int(damped.status) == Status.CONVERGED
     np.testing.assert_allclose(np.asarray(damped.q), [CUBIC_ROOT], atol=TOL64)
 
@@ -270,23 +270,23 @@ def test_solve_inside_user_jit_and_vmap():
                                atol=1e-12)
     q0s = jnp.array([[4.0, 0.7], [6.0, 1.0]])
     sols = jax.jit(jax.vmap(lambda q0: jaxmb.solve(m.constraints, q0, params=m.params)))(q0s)
-    assert np.asarray(sols.converged).all()
+    assert np.asarray(sols.ok).all()
     batch = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
     np.testing.assert_allclose(np.asarray(batch.q), np.asarray(sols.q), atol=1e-14)
 
 
 def test_solution_is_a_pytree_and_summary_reads_well():
     q0s = np.array([[-2.0], [0.0], [-1.0]])
-    sols = jaxmb.solve_batch(cubic, q0s, max_iter=20, method="newton")
+    sols = jaxmb.solve_batch(cubic, q0s, max_steps=20, method="newton")
     leaves = jax.tree_util.tree_leaves(sols)
     assert len(leaves) == 5 and all(leaf.shape[0] == 3 for leaf in leaves)
     text = sols.summary()
     assert "2 of 3 solves converged" in text
-    assert "1 MAX_ITERATIONS" in text and "max_iter" in text
+    assert "1 MAX_STEPS" in text and "max_steps" in text
 
 
 def test_every_status_says_what_to_do():
-    hints = {Status.CONVERGED: "within", Status.MAX_ITERATIONS: "raise max_iter",
+    hints = {Status.CONVERGED: "within", Status.MAX_STEPS: "raise max_steps",
              Status.SINGULAR_JACOBIAN: "degrees_of_freedom", Status.NONFINITE: "domain",
              Status.LOCAL_MINIMUM: "other guesses"}
     assert set(hints) == set(Status)
@@ -298,11 +298,11 @@ def test_unique_solutions_treats_angles_modulo_two_pi():
     sols = jaxmb.Solution(
         q=np.array([[1.0, 0.5], [1.0, 0.5 + 2 * np.pi], [1.0, np.pi - 1e-9], [1.0, -np.pi + 1e-9],
                     [2.0, 0.5], [7.0, 7.0]]),
-        status=np.array([0, 0, 0, 0, 0, 3]), iterations=np.zeros(6), residual_norm=np.zeros(6),
+        status=np.array([0, 0, 0, 0, 0, 3]), steps=np.zeros(6), residual_norm=np.zeros(6),
         step_norm=np.zeros(6))
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[1])
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[1])
     assert sorted(counts.tolist()) == [1, 2, 2]
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6)
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6)
     assert sorted(counts.tolist()) == [1, 1, 1, 1, 1]  # without angles nothing wraps
     with pytest.raises(ValueError, match="angles must index"):
         jaxmb.unique_solutions(sols, angles=[5])
@@ -314,8 +314,8 @@ def test_bad_arguments_raise_clear_errors():
         jaxmb.solve(m.constraints, np.zeros((2, 2)), params=m.params)
     with pytest.raises(ValueError, match=r"q0s must have shape \(B, n\)"):
         jaxmb.solve_batch(m.constraints, np.zeros(2), params=m.params)
-    with pytest.raises(ValueError, match="max_iter"):
-        jaxmb.solve(m.constraints, m.q0, params=m.params, max_iter=-1)
+    with pytest.raises(ValueError, match="max_steps"):
+        jaxmb.solve(m.constraints, m.q0, params=m.params, max_steps=-1)
     with pytest.raises(ValueError, match="atol"):
         jaxmb.solve(m.constraints, m.q0, params=m.params, atol=-1.0)
     with pytest.raises(ValueError, match="t must be a scalar"):
@@ -326,17 +326,17 @@ def test_bad_arguments_raise_clear_errors():
 
 
 def _batch_fields(s):
-    return [np.asarray(x) for x in (s.q, s.status, s.iterations, s.residual_norm, s.step_norm)]
+    return [np.asarray(x) for x in (s.q, s.status, s.steps, s.residual_norm, s.step_norm)]
 
 
 def test_chunking_and_packing_do_not_change_results():
     m = jaxmb.models.seed_task4()
     rng = np.random.default_rng(11)
     q0s = np.column_stack([rng.uniform(-10, 10, 3001), rng.uniform(-np.pi, np.pi, 3001)])
-    q0s[17] = [1e30, 0.5]  # runs to max_iter: forces packing into small chunks
+    q0s[17] = [1e30, 0.5]  # runs to max_steps: forces packing into small chunks
     q0s[18] = [np.nan, 0.5]
     ref = jaxmb.solve_batch(m.constraints, q0s, params=m.params, method="newton")
-    assert int(ref.status[17]) == Status.MAX_ITERATIONS
+    assert int(ref.status[17]) == Status.MAX_STEPS
     assert int(ref.status[18]) == Status.NONFINITE
     for chunk in (64, 1000, 4096):
         other = jaxmb.solve_batch(m.constraints, q0s, params=m.params, chunk_size=chunk,
@@ -447,12 +447,12 @@ def test_ninety_coordinates_solve_and_repacking_keeps_counts(rng):
     m = jaxmb.models.closed_chain(30)  # n = 90: the loop back substitution, 64-lane chunks
     q0s = m.q0 + 0.1 * rng.normal(size=(300, 90))
     ref = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
-    assert np.asarray(ref.converged).all()
+    assert np.asarray(ref.ok).all()
     C = jax.vmap(lambda q: m.constraints(q, 0.0, m.params))(ref.q)
     assert float(jnp.max(jnp.abs(C))) < 1e-12
     # a batch that runs in one chunk to the end against one repacked in many rounds
     one = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params, chunk_size=512)
-    np.testing.assert_array_equal(np.asarray(one.iterations), np.asarray(ref.iterations))
+    np.testing.assert_array_equal(np.asarray(one.steps), np.asarray(ref.steps))
     np.testing.assert_allclose(np.asarray(one.q), np.asarray(ref.q), rtol=0, atol=1e-13)
 
 
@@ -490,7 +490,7 @@ def test_a_custom_vjp_constraint_solves_with_reverse_mode():
     q0s = exact(2.0) + 0.3 * np.random.default_rng(0).normal(size=(50, 2))
     for linear_solver in ("auto", "lu"):
         sols = jaxmb.solve_batch(cons, q0s, 0.0, params, linear_solver=linear_solver)
-        assert np.asarray(sols.converged).all()
+        assert np.asarray(sols.ok).all()
         np.testing.assert_allclose(np.asarray(sols.q), np.broadcast_to(exact(2.0), (50, 2)),
                                    atol=1e-12)
     g = jax.grad(lambda r: jaxmb.solve(cons, jnp.array([1.5, 0.5]), 0.0, {"r": r}).q[0])(2.0)
@@ -501,3 +501,51 @@ def test_a_custom_vjp_constraint_solves_with_reverse_mode():
     with pytest.raises(TypeError, match="acceleration_rhs .* needs forward-mode"):
         cons.acceleration_rhs(sol.q, jnp.ones(2), 0.0, params)
 
+
+
+# ------------------------------------------------------------- one parameter set per guess
+
+
+def test_solve_batch_with_one_parameter_set_per_guess():
+    """Task 4 for B points (c, h): r = hypot(c, h), phi = atan2(h, c), dr/dh = h / r."""
+    m = jaxmb.models.seed_task4()
+    B = 11
+    c, h = np.linspace(1.0, 4.0, B), np.linspace(2.0, 6.0, B)
+    q0s = np.tile([4.0, 0.8], (B, 1))
+    q0s[3] = np.nan  # fails alone
+    params = {"c": c, "h": h}
+    sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, params, batch_params=True, chunk_size=4)
+    good = np.arange(B) != 3
+    assert list(np.asarray(sols.ok)) == list(good)
+    assert int(sols.status[3]) == Status.NONFINITE
+    np.testing.assert_allclose(np.asarray(sols.q)[good],
+                               np.stack([np.hypot(c, h), np.arctan2(h, c)], 1)[good], atol=1e-12)
+    # a guess with its own parameters takes the steps solve takes for it alone
+    for i in (0, 7):
+        one = jaxmb.solve(m.constraints, q0s[i], 0.0, {"c": c[i], "h": h[i]})
+        assert int(one.steps) == int(sols.steps[i])
+    traced = jax.jit(lambda p: jaxmb.solve_batch(m.constraints, q0s, 0.0, p,
+                                                 batch_params=True).q)(params)
+    np.testing.assert_allclose(np.asarray(traced)[good], np.asarray(sols.q)[good], atol=1e-14)
+    grad = jax.grad(lambda hh: jnp.sum(jaxmb.solve_batch(
+        m.constraints, q0s[good], 0.0, {"c": c[good], "h": hh}, batch_params=True).q[:, 0]))(
+        h[good])
+    np.testing.assert_allclose(np.asarray(grad), h[good] / np.hypot(c, h)[good], rtol=1e-12)
+    with pytest.raises(ValueError, match="leading axis of length B = 11"):
+        jaxmb.solve_batch(m.constraints, q0s, 0.0, {"c": c[:3], "h": h}, batch_params=True)
+
+
+def test_old_spellings_name_their_replacements():
+    m = jaxmb.models.seed_task4()
+    sol = jaxmb.solve(m.constraints, m.q0, 0.0, m.params)
+    for old, new in (("converged", "ok"), ("iterations", "steps")):
+        with pytest.raises(AttributeError, match=f"Solution.{old} was renamed: use {new}"):
+            getattr(sol, old)
+    with pytest.raises(AttributeError, match="use Status.MAX_STEPS"):
+        Status.MAX_ITERATIONS  # noqa: B018
+    for fn in (jaxmb.solve, jaxmb.solve_batch):
+        with pytest.raises(TypeError, match="no longer takes max_iter=: use max_steps="):
+            fn(m.constraints, m.q0, 0.0, m.params, max_iter=5)
+    with pytest.raises(TypeError, match="use atol="):
+        jaxmb.unique_solutions(jaxmb.solve_batch(m.constraints, m.q0[None], 0.0, m.params),
+                               tol=1e-6)

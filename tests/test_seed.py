@@ -95,12 +95,12 @@ def test_task4_matches_plain_numpy_newton():
     ref_q, ref_k = _numpy_newton_task4(m.q0)
     sol = jaxmb.solve(m.constraints, m.q0, params=m.params, atol=1e-12, rtol=0.0)
     assert int(sol.status) == jaxmb.Status.CONVERGED
-    assert int(sol.iterations) == ref_k == 5  # 5 iterations to 1e-12
+    assert int(sol.steps) == ref_k == 5  # 5 iterations to 1e-12
     np.testing.assert_allclose(np.asarray(sol.q), ref_q, atol=TOL64)
     np.testing.assert_allclose(np.asarray(sol.q), [5.0, np.arctan(4 / 3)], atol=TOL64)
     # default tolerances reach the same point
     sol = jaxmb.solve(m.constraints, m.q0, params=m.params)
-    assert bool(sol.converged)
+    assert bool(sol.ok)
     np.testing.assert_allclose(np.asarray(sol.q), [5.0, 0.927295218], atol=1e-9)
 
 
@@ -109,11 +109,11 @@ def test_task4_batch_finds_all_four_solutions():
     rng = np.random.default_rng(0)
     q0s = np.column_stack([rng.uniform(-10, 10, 2000), rng.uniform(-np.pi, np.pi, 2000)])
     sols = jaxmb.solve_batch(m.constraints, q0s, params=m.params)
-    configs, counts = jaxmb.unique_solutions(sols, tol=1e-6, angles=[1])
+    configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[1])
     a = np.arctan(4 / 3)
     exact = np.array([[5, a], [-5, a], [5, a - np.pi], [-5, a - np.pi]])
     assert len(counts) == 4
-    assert counts.sum() == int(np.sum(np.asarray(sols.converged)))
+    assert counts.sum() == int(np.sum(np.asarray(sols.ok)))
     for e in exact:
         assert np.min(np.max(np.abs(configs - e), axis=1)) < 1e-9
     # every converged guess satisfies C = 0 in its own right

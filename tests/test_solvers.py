@@ -427,7 +427,7 @@ def test_float32_guesses_with_float64_params(solver):
     q0s = _guesses(chain, 64, 0.05).astype(np.float32)
     sol = jaxmb.solve_batch(chain.constraints, q0s, 0.0, chain.params, linear_solver=solver)
     assert sol.q.dtype == jnp.float32
-    assert np.asarray(sol.converged).mean() > 0.95
+    assert np.asarray(sol.ok).mean() > 0.95
     # and the implicit gradient of a single float32 solve is float32 too
     dq_dt = jax.jacfwd(lambda t: jaxmb.solve(chain.constraints, q0s[0], t, chain.params,
                                              linear_solver=solver).q)(jnp.float32(0.0))
@@ -450,8 +450,8 @@ def test_a_coupling_on_one_branch_is_in_the_pattern():
     q0s = 0.3 + 0.05 * np.random.default_rng(3).normal(size=(12, n))
     got = jaxmb.solve_batch(cons, q0s, linear_solver="band")
     want = jaxmb.solve_batch(cons, q0s, linear_solver="lu")
-    assert np.asarray(got.converged).all() and (np.asarray(got.q)[:, 0] > 1.0).all()
-    np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(want.iterations))
+    assert np.asarray(got.ok).all() and (np.asarray(got.q)[:, 0] > 1.0).all()
+    np.testing.assert_array_equal(np.asarray(got.steps), np.asarray(want.steps))
     np.testing.assert_allclose(np.asarray(got.q), np.asarray(want.q), atol=1e-12)
 
 
@@ -465,7 +465,7 @@ def test_a_diagonal_band_solves():
     solver = solvers.select(jaxmb.Constraints(fn), jnp.zeros(n), 0.0, None)
     assert isinstance(solver, solvers.Banded) and solver.band.width == 1
     sol = jaxmb.solve_batch(fn, np.random.default_rng(1).normal(size=(5, n)))
-    assert np.asarray(sol.converged).all()
+    assert np.asarray(sol.ok).all()
     np.testing.assert_allclose(np.asarray(sol.q), 0.6823278038280193, atol=1e-12)
     one = jaxmb.solve(lambda q, t: q**3 + q - 1.0, jnp.ones(1), linear_solver="band")
     assert int(one.status) == Status.CONVERGED

@@ -210,7 +210,7 @@ def _lane_decide(opts: Options, st: State, rnorm, r_finite, tol, singular, j_fin
     tried = wants_step & j_finite & ~singular
     status = first_true(
         [~r_finite, converged, out_of_iters, ~j_finite, singular, ~step_ok, conv_new],
-        [Status.NONFINITE, Status.CONVERGED, Status.MAX_ITERATIONS, Status.NONFINITE,
+        [Status.NONFINITE, Status.CONVERGED, Status.MAX_STEPS, Status.NONFINITE,
          Status.SINGULAR_JACOBIAN, Status.NONFINITE, Status.CONVERGED],
         jnp.int32(RUNNING))
     # q_k is returned when C is not finite at q_k (only q0 can be: a later iterate with a

@@ -147,7 +147,7 @@ def _lm_lane(f, max_iter, gtol, q, k, status, residual_norm, step_norm, ext: LM,
     conv_new = accept & (rnorm_try <= tol)
     status = first_true(
         [~r_finite, converged, out_of_iters, ~j_finite, stationary, conv_new, stuck],
-        [Status.NONFINITE, Status.CONVERGED, Status.MAX_ITERATIONS, Status.NONFINITE,
+        [Status.NONFINITE, Status.CONVERGED, Status.MAX_STEPS, Status.NONFINITE,
          Status.LOCAL_MINIMUM, Status.CONVERGED, Status.LOCAL_MINIMUM],
         jnp.int32(RUNNING))
     ext = ext._replace(lam=jnp.where(wants_step, lam, ext.lam),

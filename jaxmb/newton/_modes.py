@@ -4,24 +4,41 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._validation import is_traced, renamed
 from ._types import Solution, Status
 
 __all__ = ["unique_solutions"]
 
 
-def unique_solutions(sols: Solution, tol: float = 1e-6, angles=None):
+@renamed(tol="use atol=")
+def unique_solutions(sols: Solution, atol: float = 1e-6, angles=None):
     """The distinct converged configurations of a batch, and how many guesses reached each.
 
     Args:
       sols: a batched :class:`Solution` (from :func:`solve_batch`).
-      tol: two configurations are the same when every coordinate differs by at most ``tol``.
+      atol: two configurations are the same when every coordinate differs by at most
+        ``atol``.
       angles: indices of coordinates compared modulo 2 pi (theta and theta + 2 pi are the same
         configuration); those coordinates are reported wrapped to [-pi, pi).
 
     Returns:
       ``(configurations, counts)``: NumPy arrays of shape ``(k, n)`` and ``(k,)``, sorted by
       decreasing count. Only converged guesses are counted.
+
+    It reads the values (NumPy), so it runs outside ``jit``; a traced Solution is a
+    TypeError.
+
+    Example::
+
+        m = jaxmb.models.four_bar()
+        q0s = m.q0 + np.random.default_rng(1).normal(size=(200, m.q0.size))
+        modes, counts = jaxmb.unique_solutions(jaxmb.solve_batch(m.constraints, q0s, 0.0,
+                                                                 m.params), angles=[0, 1, 2])
     """
+    if is_traced(sols):
+        raise TypeError("unique_solutions reads the values of a Solution: call it on a "
+                        "concrete one, outside jit")
+    tol = atol
     q = np.asarray(sols.q)
     if q.ndim != 2:
         raise ValueError(f"unique_solutions expects a batched Solution with q of shape (B, n), "

@@ -16,6 +16,7 @@ from .._validation import (
     max_iterations,
     nonnegative,
     positive_int,
+    renamed,
     staging,
     time_scalar,
 )
@@ -29,7 +30,7 @@ from ._kernel import (
     run_phases,
 )
 from ._scheduler import DEFAULT_MEMORY, chunk_threads, lanes_per_chunk, run_batch
-from ._sharding import resolve_devices
+from ._sharding import batch_params_axis, resolve_devices
 from ._types import Solution, Status
 
 __all__ = ["options", "solve", "solve_batch"]
@@ -62,19 +63,19 @@ def _batch_jit(cons, solver, opts, q0s, t, params, atol, rtol):
     return _solution(cons, st, t, params)
 
 
-def options(atol, rtol, max_iter, damped, method) -> Options:
-    """The kernel's static options, checked (``max_iter=None``: the method's default)."""
+def options(atol, rtol, max_steps, damped, method) -> Options:
+    """The kernel's static options, checked (``max_steps=None``: the method's default)."""
     nonnegative(atol=atol, rtol=rtol)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    max_iter = DEFAULT_MAX_ITER[method] if max_iter is None else max_iterations(max_iter)
-    return Options(max_iter, bool(damped), method, buffered=_speed.enabled("buffering"))
+    max_steps = DEFAULT_MAX_ITER[method] if max_steps is None else max_iterations(max_steps)
+    return Options(max_steps, bool(damped), method, buffered=_speed.enabled("buffering"))
 
 
 _OPTIONS_DOC = """
       atol, rtol: stop when ``max|C| <= atol + rtol * ||C_q||_inf * max(1, ||q||_inf)``.
         ``None`` uses :func:`default_tolerances` of the guesses' dtype.
-      max_iter: maximum number of updates, Newton steps and Levenberg-Marquardt passes
+      max_steps: maximum number of updates, Newton steps and Levenberg-Marquardt passes
         together; ``None``: 50 for "newton", 100 for "auto" and "lm".
       method: "auto" (the default): Newton steps, and for a guess whose Newton step is
         singular or leaves the domain of C, or whose max|C| has not improved for 16 steps,
@@ -82,7 +83,7 @@ _OPTIONS_DOC = """
         (a guess converges when either method takes it to a root; where Newton converges
         without stalling in at most 25 steps, "auto" is Newton, step for step); "newton":
         Newton steps only (a guess in such trouble stops with SINGULAR_JACOBIAN, NONFINITE or
-        MAX_ITERATIONS); "lm": Levenberg-Marquardt from the start. The globalised methods
+        MAX_STEPS); "lm": Levenberg-Marquardt from the start. The globalised methods
         stop a guess at a local minimum of |C| that is not a root with
         ``Status.LOCAL_MINIMUM``.
       damped: backtrack each Newton step on ||C||^2 (Armijo halving, at most 12 halvings).
@@ -99,12 +100,13 @@ _OPTIONS_DOC = """
         "gauss" for n > 4) gives "lu"."""
 
 
+@renamed(max_iter="use max_steps=")
 def solve(fn_or_cons, q0, t=0.0, params=None, *, atol=None, rtol=None,
-          max_iter: int | None = None, method: str = "auto", damped: bool = False,
+          max_steps: int | None = None, method: str = "auto", damped: bool = False,
           linear_solver: str = "auto") -> Solution:
     q0 = coordinates(q0, "q0")
     cons = as_constraints(fn_or_cons)
-    opts = options(atol, rtol, max_iter, damped, method)
+    opts = options(atol, rtol, max_steps, damped, method)
     t = time_scalar(t, q0.dtype)
     if is_traced(q0, t, params) or staging():
         sol = _traced_solve(cons, opts, q0[None], t, params, atol, rtol, linear_solver)
@@ -126,25 +128,41 @@ solve.__doc__ = """Solve C(q, t[, params]) = 0 for q by Newton-Raphson from one 
     _OPTIONS_DOC + """
 
     Returns:
-      :class:`Solution` with ``q`` of shape ``(n,)`` and scalar fields.
+      :class:`Solution` with ``q`` of shape ``(n,)``, its :class:`Status` code ``status``
+      (CONVERGED, MAX_STEPS, SINGULAR_JACOBIAN, NONFINITE or LOCAL_MINIMUM), ``ok``,
+      ``steps``, ``residual_norm`` and ``step_norm``.
 
     Jit-compiled; also works inside a user's ``jit`` and ``vmap``. ``jax.grad`` and
     ``jax.jacfwd`` of ``sol.q`` with respect to ``t`` and ``params`` follow the implicit
     function theorem at the solution (one linear solve with C_q); they are zero where the
     solve did not converge or C_q is singular.
+
+    Example::
+
+        m = jaxmb.models.seed_task4()
+        sol = jaxmb.solve(m.constraints, m.q0, 0.0, m.params)
+        sol.q, bool(sol.ok), int(sol.steps)    # [5, 0.9273], True, 5
     """
 
 
-def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, atol=None, rtol=None,
-                max_iter: int | None = None, method: str = "auto", damped: bool = False,
+@renamed(max_iter="use max_steps=")
+def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, batch_params: bool = False,
+                atol=None, rtol=None,
+                max_steps: int | None = None, method: str = "auto", damped: bool = False,
                 linear_solver: str = "auto", chunk_size: int | None = None,
                 memory_budget: int | None = None, progress=False, devices=None,
                 threads: int | None = None) -> Solution:
     cons = as_constraints(fn_or_cons)
     mesh, out_sharding = resolve_devices(devices, q0s)
     q0s = batch_of_coordinates(q0s)
-    opts = options(atol, rtol, max_iter, damped, method)
+    opts = options(atol, rtol, max_steps, damped, method)
     t = time_scalar(t, q0s.dtype)
+    if batch_params_axis(params, q0s.shape[0], batch_params) == 0:
+        if mesh is not None:
+            raise ValueError("batch_params=True runs on one device: pass devices=None (or "
+                             "split the batch over devices yourself)")
+        return _per_guess_params_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver,
+                                       chunk_size, memory_budget, progress)
     if is_traced(q0s, t, params) or staging():
         return _traced_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver)
     fields = _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,
@@ -162,6 +180,47 @@ def _traced_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver):
     solver = solvers.select(cons, jax.ShapeDtypeStruct(q0s.shape[1:], q0s.dtype), t, params,
                             linear_solver)
     return _batch_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
+
+
+@kernel(static_argnames=("cons", "solver", "opts"))
+def _per_guess_jit(cons, solver, opts, q0s, t, params, atol, rtol):
+    """Every row of ``q0s`` with its own row of ``params``: the kernel of one guess, mapped."""
+    def one(q0, p):
+        sol = _batch_jit(cons, solver, opts, q0[None], t, p, atol, rtol)
+        return jax.tree_util.tree_map(lambda a: a[0], sol)
+
+    return jax.vmap(one)(q0s, params)
+
+
+def _per_guess_params_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,
+                            memory_budget, progress):
+    """solve_batch with one parameter set per guess: chunks of ``chunk_size`` guesses through
+    one compiled program (the last chunk padded), or all at once inside a user's trace."""
+    lane = jax.ShapeDtypeStruct(q0s.shape[1:], q0s.dtype)
+    first = jax.tree_util.tree_map(lambda x: x[0], params)
+    solver = solvers.select(cons, lane, t, first, linear_solver)
+    if is_traced(q0s, t, params) or staging():
+        return _per_guess_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
+    B = q0s.shape[0]
+    if chunk_size is None:
+        lanes = lanes_per_chunk(solver, q0s.dtype.itemsize, memory_budget or DEFAULT_MEMORY)
+    else:
+        lanes = positive_int(chunk_size, "chunk_size")
+    lanes = max(1, min(lanes, B))
+    params = jax.tree_util.tree_map(np.asarray, params)
+    report = progress if callable(progress) else None
+    parts = []
+    for start in range(0, B, lanes):
+        rows = np.arange(start, start + lanes).clip(max=B - 1)  # the last chunk padded
+        sol = _per_guess_jit(cons, solver, opts, jnp.asarray(q0s[rows]), t,
+                             jax.tree_util.tree_map(lambda x, r=rows: x[r], params), atol, rtol)
+        count = min(lanes, B - start)
+        parts.append([np.asarray(a)[:count] for a in sol])
+        if report is not None:
+            report(min(start + lanes, B), B)
+    if not parts:
+        return _per_guess_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
+    return Solution(*(jax.device_put(np.concatenate(f)) for f in zip(*parts, strict=True)))
 
 
 def _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,
@@ -187,24 +246,23 @@ def _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_siz
 
 solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of shape ``(B, n)``.
 
-    ``t`` and ``params`` are shared by all guesses (``jax.vmap`` :func:`solve` to batch them
-    too). Returns a :class:`Solution` whose fields have the batch as their leading axis; every
-    guess has its own status, and a failed guess never changes the result of another.
+    ``t`` and ``params`` are shared by all guesses, or one parameter set per guess with
+    ``batch_params=True``. Returns a :class:`Solution` whose fields have the batch as their
+    leading axis; every guess has its own status, and a failed guess never changes the result
+    of another.
 
-    How it runs: the guesses go through one compiled kernel in chunks of ``chunk_size`` lanes,
-    several at once on a multi-core CPU (``threads``). A chunk returns once a quarter of its
-    guesses have finished (three quarters when chunks run at once), and the guesses still running
-    are packed into fewer chunks (of 64 lanes once they no longer half fill a big one), so
-    finished and slow guesses never keep a whole chunk iterating. Chunk sizes are fixed powers
-    of two, so a new batch size reuses the compiled kernel instead of recompiling, and memory
-    stays bounded by the chunks running at once, whatever B is.
-
-    Called inside a user's ``jit`` or ``grad`` (traced arguments), it runs all guesses in one
-    traced loop instead: differentiable like :func:`solve`, but every guess then runs as long
-    as the slowest.
+    The guesses run through one compiled kernel in chunks of bounded memory, several chunks
+    at once on a multi-core CPU, and finished guesses leave their chunk early, so a few slow
+    guesses do not hold up the batch (the scheduler is described in docs/design.md). Inside a
+    user's ``jit`` or ``grad`` (traced arguments) all guesses run in one traced loop instead:
+    differentiable like :func:`solve`, but every guess then runs as long as the slowest.
 
     Args:
-      fn_or_cons, q0s, t, params: as for :func:`solve`, with ``q0s`` of shape ``(B, n)``.""" + \
+      fn_or_cons, q0s, t, params: as for :func:`solve`, with ``q0s`` of shape ``(B, n)``.
+      batch_params: ``True``: every leaf of ``params`` has a leading axis of length B, one
+        parameter set per guess (a design sweep); the guesses then run in chunks of
+        ``chunk_size`` through one compiled program, the guesses of a chunk together until
+        the slowest of them stops, on one device.""" + \
     _OPTIONS_DOC + """
       chunk_size: guesses per kernel call; default from ``memory_budget``, at most 4096.
       memory_budget: bytes the working set of one chunk may take (default 256 MiB); sets the
@@ -220,16 +278,22 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
       progress: ``True`` prints progress to stderr when a batch runs longer than 2 s; or a
         callable ``progress(done, total)`` called after each chunk.
       devices: ``None`` (one device, or the devices ``q0s`` is already sharded over), ``"all"``
-        (``jax.devices()``), or a list of devices. The guesses are spread over the devices,
-        each device taking an equal share of up to 16 chunks' worth of guesses per call through
-        ``chunk_size`` lanes that refill themselves from its share as guesses finish (its
-        stragglers then go through the chunks above); a batch that does not divide evenly is
-        padded and the padding removed. The sharded
-        program is compiled apart from the single-device one, and XLA may round its lane
-        arithmetic differently in the last bit (and on CPU devices, systems that need LAPACK
-        run one matrix per call there: jaxlib's batched CPU kernels can deadlock across host
-        devices). So guesses where Newton is well conditioned end with the same status and
-        iteration count and floats equal to a few ulps; a guess that wanders chaotically for
-        many iterations may take another path. A ``q0s`` that is a sharded ``jax.Array`` gives
-        results with the same sharding.
+        (``jax.devices()``), or a list of devices to spread the guesses over (a batch that
+        does not divide evenly is padded and the padding removed; a sharded ``q0s`` gives
+        results with the same sharding). Guesses where Newton is well conditioned end with
+        the same status and step count as on one device and floats equal to a few ulps (the
+        sharded program is compiled apart); a guess that wanders chaotically for many
+        steps may take another path.
+
+    Returns:
+      :class:`Solution` with ``q`` of shape ``(B, n)`` and a ``status``, ``ok``, ``steps``,
+      ``residual_norm`` and ``step_norm`` per guess.
+
+    Example::
+
+        m = jaxmb.models.four_bar()
+        q0s = m.q0 + np.random.default_rng(0).normal(size=(1000, m.q0.size))
+        sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, m.params)
+        print(sols.summary())
+        modes = jaxmb.unique_solutions(sols)
     """

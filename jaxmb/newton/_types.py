@@ -8,17 +8,31 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from .._validation import removed_field
+
 __all__ = ["HANDOFF", "RUNNING", "Solution", "Status", "default_tolerances", "first_true"]
 
 RUNNING = -1  # the status of a lane still iterating (never returned to a user)
 HANDOFF = -2  # a lane that Newton passes give up on for Levenberg-Marquardt ones (internal)
 
 
-class Status(enum.IntEnum):
+class _StatusType(enum.EnumMeta):
+    """Names a status's new spelling when an old one is asked for."""
+
+    _RENAMED = {"MAX_ITERATIONS": "MAX_STEPS"}
+
+    def __getattr__(cls, name):
+        if name in _StatusType._RENAMED:
+            raise AttributeError(f"Status.{name} was renamed: use Status."
+                                 f"{_StatusType._RENAMED[name]} (see docs/changelog.md)")
+        raise AttributeError(name)
+
+
+class Status(enum.IntEnum, metaclass=_StatusType):
     """Outcome of one solve. ``Status(code).message`` says what to do about it."""
 
     CONVERGED = 0
-    MAX_ITERATIONS = 1
+    MAX_STEPS = 1
     SINGULAR_JACOBIAN = 2
     NONFINITE = 3
     LOCAL_MINIMUM = 4
@@ -30,8 +44,8 @@ class Status(enum.IntEnum):
 
 _MESSAGES = {
     Status.CONVERGED: "converged: the residual norm is within atol + rtol * scale.",
-    Status.MAX_ITERATIONS: (
-        "did not converge within max_iter iterations: raise max_iter, try method='lm', "
+    Status.MAX_STEPS: (
+        "did not converge within max_steps steps: raise max_steps, try method='lm', "
         "or start closer to a solution."
     ),
     Status.SINGULAR_JACOBIAN: (
@@ -60,21 +74,24 @@ class Solution(NamedTuple):
       q: the last iterate, shape ``(n,)`` (``(B, n)`` from :func:`jaxmb.solve_batch`). For a
         failed solve this is the last finite iterate.
       status: :class:`Status` code (int32).
-      iterations: number of updates taken.
+      steps: number of updates taken (Newton steps and Levenberg-Marquardt passes).
       residual_norm: max-norm of C at ``q``.
       step_norm: max-norm of the last update.
     """
 
     q: Any
     status: Any
-    iterations: Any
+    steps: Any
     residual_norm: Any
     step_norm: Any
 
     @property
-    def converged(self):
-        """Boolean (array): ``status == Status.CONVERGED``."""
+    def ok(self):
+        """Boolean (array) per guess: ``status == Status.CONVERGED``."""
         return self.status == Status.CONVERGED
+
+    converged = removed_field("Solution", "converged", "ok")
+    iterations = removed_field("Solution", "iterations", "steps")
 
     def summary(self) -> str:
         """A readable account of how many solves converged and why the others failed.

@@ -43,9 +43,9 @@ def same_to_rounding(a, b):
     difference of O(|q|) numbers, so it is compared to an ulp of q.
     """
     sa, sb = np.asarray(a.status), np.asarray(b.status)
-    ka, kb = np.asarray(a.iterations), np.asarray(b.iterations)
+    ka, kb = np.asarray(a.steps), np.asarray(b.steps)
     tame = (sa == jaxmb.Status.CONVERGED) & (ka <= 12)
-    structural = (sa != jaxmb.Status.CONVERGED) & (sa != jaxmb.Status.MAX_ITERATIONS) & (ka == 0)
+    structural = (sa != jaxmb.Status.CONVERGED) & (sa != jaxmb.Status.MAX_STEPS) & (ka == 0)
     exact = np.array_equal(sa[tame | structural], sb[tame | structural]) and \
         np.array_equal(ka[tame | structural], kb[tame | structural])
     close = all(np.allclose(np.asarray(x)[tame], np.asarray(y)[tame], rtol=1e-13, atol=1e-14)
