@@ -783,6 +783,16 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
       has its own steps and statuses: a NaN parameter set fails alone.
 
     ``dyn``, ``rtol``, ``atol``, ``max_steps`` and ``redundant`` are those of :func:`simulate`.
+
+    Example::
+
+        m = jaxmb.models.pendulum()
+        lengths = np.array([0.5, 1.0, 2.0])
+        rows = {k: np.full(3, v) for k, v in m.params.items()} | {"L": lengths}
+        q0s = np.stack([jaxmb.models.pendulum(length=L).q0 for L in lengths])
+        sims = jaxmb.simulate_batch(m.dynamics, q0s, np.zeros_like(q0s),
+                                    np.linspace(0.0, 0.5, 6), rows, batch_params=True)
+        sims.q.shape, sims.ok.all()    # (3, 6, 3), True
     """
     dyn = _as_dynamics(dyn)
     mesh, _ = resolve_devices(devices, q0s)

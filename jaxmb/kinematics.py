@@ -111,6 +111,13 @@ def velocities(fn_or_cons, q, t=0.0, params=None):
       reports such times.
 
     Jit-compiled; works under ``jit``, ``vmap`` and ``grad``.
+
+    Example::
+
+        m = jaxmb.models.slider_crank()
+        q = jaxmb.solve(m.constraints, m.q0, 0.3, m.params).q
+        q_dot = jaxmb.velocities(m.constraints, q, 0.3, m.params)
+        q_ddot = jaxmb.accelerations(m.constraints, q, q_dot, 0.3, m.params)
     """
     cons = as_constraints(fn_or_cons)
     q = coordinates(q)
@@ -508,6 +515,15 @@ def kinematic_analysis_batch(fn_or_cons, q0s, times, params=None, *, batch_param
       (``q`` of shape ``(B, N, n)``, ``lock_index`` of shape ``(B,)``, ...).
 
     ``fn_or_cons`` and the remaining options are those of :func:`kinematic_analysis`.
+
+    Example::
+
+        m = jaxmb.models.slider_crank()
+        rods = np.array([0.45, 0.5, 0.6])
+        rows = {k: np.full(3, v) for k, v in m.params.items()} | {"rod": rods}
+        res = jaxmb.kinematic_analysis_batch(m.constraints, np.tile(m.q0, (3, 1)),
+                                             np.linspace(0.0, 1.0, 21), rows, batch_params=True)
+        res.q.shape, res.lock_index    # (3, 21, 9), [-1, -1, -1]
     """
     cons = as_constraints(fn_or_cons)
     mesh, out_sharding = resolve_devices(devices, q0s)
