@@ -126,7 +126,7 @@ def _task4(jaxmb):
     print("  from r = 4, phi = pi/4:")
     print(f"    r   = {r:.6f}")
     print(f"    phi = {phi:.6f} rad   (atan(4/3) = {np.arctan(4 / 3):.6f})")
-    print(f"    status {jaxmb.Status(int(sol.status)).name}, {int(sol.steps)} iterations, "
+    print(f"    status {jaxmb.Status(int(sol.status)).name}, {int(sol.steps)} steps, "
           f"max|C| = {float(sol.residual_norm):.1e}")
     print("  report: r = 5 m, phi = 0.9273 rad (correct)")
 
@@ -161,10 +161,10 @@ def _batched(jaxmb, batch, seed):
             print(f"    {s.name}: {c:,}")
     iters = np.asarray(sols.steps)[status == jaxmb.Status.CONVERGED]
     if iters.size:
-        print(f"  iterations of converged guesses: median {int(np.median(iters))}, "
+        print(f"  steps of converged guesses: median {int(np.median(iters))}, "
               f"max {int(iters.max())}")
     configs, counts = jaxmb.unique_solutions(sols, atol=1e-6, angles=[1])
-    print(f"  distinct solutions (phi compared modulo 2 pi, tol 1e-6): {len(counts)}")
+    print(f"  distinct solutions (phi compared modulo 2 pi, atol 1e-6): {len(counts)}")
     print("          r          phi   guesses")
     for (r, phi), c in zip(configs[:12], counts[:12], strict=True):
         print(f"    {r: 9.6f}  {phi: 9.6f}  {c:8,}")

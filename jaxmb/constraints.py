@@ -558,6 +558,20 @@ class DegreesOfFreedom(NamedTuple):
     redundant: Any
     """m - rank: equations that repeat information of the others."""
 
+    @property
+    def ok(self):
+        """Boolean: C_q was finite at q, so the counts mean something (else all three are -1)."""
+        return self.rank >= 0
+
+    def summary(self) -> str:
+        """A readable account (eagerly: it reads the values)."""
+        if not np.all(np.asarray(self.ok)):
+            return "C_q is not finite at q: no rank (check the model with Constraints.check)."
+        if np.ndim(self.dof):
+            return f"{np.size(self.dof)} configurations: dof {np.asarray(self.dof).tolist()}."
+        return (f"{int(self.dof)} degree(s) of freedom: rank {int(self.rank)}, "
+                f"{int(self.redundant)} redundant equation(s).")
+
 
 @_compile.kernel(static_argnames=("cons",))
 def _dof_jit(cons, q, t, params, rtol):

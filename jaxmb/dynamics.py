@@ -29,7 +29,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from . import _speed, solvers
+from . import solvers
 from ._compile import kernel
 from ._integrate import integrate
 from ._status import DynamicsStatus
@@ -44,7 +44,7 @@ from ._validation import (
     time_scalar,
 )
 from .constraints import _arity as constraints_arity
-from .constraints import as_constraints
+from .constraints import as_constraints, degrees_of_freedom
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
@@ -83,6 +83,14 @@ class Dynamics:
 
     Any coordinates work: absolute, relative joint angles, Euler parameters.
     :meth:`jaxmb.mechanisms.Mechanism.dynamics` builds one from bodies with mass.
+
+    Example (a point mass on a rod of length L, in x and y)::
+
+        rod = lambda q, t, p: jnp.array([q @ q - p["L"] ** 2])
+        dyn = jaxmb.Dynamics(rod, lambda q, p: p["m"] * jnp.eye(2),
+                             lambda q, q_dot, t, p: jnp.array([0.0, -p["m"] * p["g"]]))
+        acc = jaxmb.forward_accelerations(dyn, jnp.array([1.0, 0.0]), jnp.zeros(2), 0.0,
+                                          {"L": 1.0, "m": 1.0, "g": 9.81})
     """
 
     def __init__(self, fn_or_cons, mass_matrix: Callable, forces: Callable, *,
@@ -288,14 +296,25 @@ def _is_redundant(dyn, q, t, params, redundant) -> bool:
     answer is the same eagerly and under a trace."""
     if redundant is not None:
         return bool(redundant)
-    pattern = solvers.structure(dyn.constraints, q, t, params).pattern
+    cons = dyn.constraints
+    pattern = solvers.structure(cons, q, t, params).pattern
     m, n = pattern.shape
     if m == 0:
         return False
     if m > n:
         return True
     matched = csgraph.maximum_bipartite_matching(sparse.csr_matrix(pattern), perm_type="column")
-    return bool(np.sum(matched >= 0) < m)
+    if np.sum(matched >= 0) < m:
+        return True
+    if not is_traced(q, t, params):  # what the structure cannot show, the values can
+        extra = int(degrees_of_freedom(cons, q, t, params).redundant)
+        if extra > 0:
+            raise ValueError(
+                f"C_q of {cons.name} has {extra} dependent row(s) at q0 that its structure "
+                f"does not show (redundant constraints, as in Bricard's mechanism, or a "
+                f"singular configuration): pass redundant=True for the minimum-norm "
+                f"multipliers, or redundant=False to run as it is (status SINGULAR)")
+    return False
 
 
 _NO_STATUS_FLAG = "the result carries .status (and .ok) itself"
@@ -516,14 +535,16 @@ _PROJECTION_PASSES = 3  # after a step the state is within the step's tolerance 
 _INITIAL_PASSES = 20
 
 
-def _project_positions(cons, q, t, params, passes, redundant, buffered):
+def _project_positions(cons, q, t, params, passes, redundant):
     """q moved onto C(q, t) = 0 by at most ``passes`` Newton steps of least norm: the kernel's
     Newton passes (:func:`jaxmb.newton._kernel.run_lanes`) with minimum-norm steps through the
     normal equations, or the SVD for redundant constraints; q is returned as far as they got
     (the caller checks C there). Its derivative is that of the projection onto the
     constraints, taken at the result (:func:`_projected`)."""
     solver = solvers.select(cons, q, t, params, "lstsq" if redundant else "normal")
-    opts = Options(max_iter=passes, method="newton", buffered=buffered)
+    # without the buffering device: it does not pay for a few passes of one lane, and it
+    # made a simulation's program slower to compile (docs/performance.md#speed-devices)
+    opts = Options(max_iter=passes, method="newton", buffered=False)
     atol, rtol = resolve_tolerances(q.dtype, None, None)
     q_, t_, p_ = jax.lax.stop_gradient((q, t, params))
     st = run_lanes(cons, solver, opts, init_state(q_[None], opts), t_, p_, atol, rtol,
@@ -551,7 +572,7 @@ def _projected_jvp(cons, redundant, primals, tangents):
 
 def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
     """One trajectory (traceable): the integration of the saddle-point accelerations."""
-    redundant, buffered = mode
+    redundant = mode.redundant
     cons = dyn.constraints
     n = q0.shape[0]
     eps = jnp.finfo(q0.dtype).eps
@@ -570,7 +591,7 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
             return y, jnp.zeros((), jnp.int32)
-        q = _project_positions(cons, q, t, params, passes, redundant, buffered)
+        q = _project_positions(cons, q, t, params, passes, redundant)
         q_dot = _velocity_projection(cons, q, q_dot, t, params, redundant)
         y = jnp.concatenate([q, q_dot])
         scale = 1.0 + jnp.max(jnp.abs(q))
@@ -667,11 +688,10 @@ class _Mode(NamedTuple):
     """The static options of a simulation kernel."""
 
     redundant: bool  # the saddle system by the pseudo-inverse (minimum-norm lam)
-    buffered: bool  # the speed device "buffering" in the projections' Newton passes
 
 
 def _mode(redundant) -> _Mode:
-    return _Mode(bool(redundant), _speed.enabled("buffering"))
+    return _Mode(bool(redundant))
 
 
 @kernel(static_argnames=("dyn", "mode"))
@@ -717,9 +737,10 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-
       redundant: solve the saddle system for the minimum-norm lam (redundant constraints,
         C_q rank deficient). ``None`` (the default): True where the structure of C_q forces
         dependent rows (more rows than coordinates, or structural rank below m), else
-        False; the same eagerly and under ``jit``. Constraints that are redundant only
-        numerically (Bricard's mechanism: jaxmb.degrees_of_freedom shows it) need
-        ``redundant=True``: without it the run stops at once with status SINGULAR.
+        False. Constraints that are redundant only numerically (Bricard's mechanism:
+        jaxmb.degrees_of_freedom shows it) need ``redundant=True``: eagerly, a
+        ``ValueError`` says so; under a trace, where the values are unknown, the run stops at
+        once with status SINGULAR.
 
     Returns:
       :class:`Simulation` with ``q``, ``q_dot``, ``q_ddot`` (N, n), ``lam`` (N, m), a

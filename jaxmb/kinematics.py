@@ -153,7 +153,7 @@ class KinematicAnalysis(NamedTuple):
         whose position solve failed all three are NaN; at a converged time where C_q is
         numerically singular (``rcond < singular_tol``) ``q`` is the solution but ``q_dot`` and
         ``q_ddot`` are NaN (they are unbounded at a lock).
-      status: the Newton :class:`jaxmb.Status` code of each time's position solve, ``(N,)``.
+      status: the :class:`jaxmb.Status` code of each time's position solve, ``(N,)``.
       steps: position-solve steps (Newton and Levenberg-Marquardt) taken at each time,
         ``(N,)``.
       residual_norm: max|C| at the returned position (at the last iterate where a solve

@@ -20,8 +20,8 @@ Conventions (the same in every function of this module):
   ``[-pi/2, pi/2]`` for Tait-Bryan ones.
 * Gimbal lock (second angle 0 or pi for proper Euler, +-pi/2 for Tait-Bryan) leaves only the sum
   or difference of the first and third angles defined. The rule here is scipy's: **the third
-  angle is set to zero** and the first carries the whole rotation. No warning is raised; pass
-  ``return_gimbal_lock=True`` to get a boolean flag.
+  angle is set to zero** and the first carries the whole rotation. No warning is raised;
+  :func:`matrix_gimbal_lock` and :func:`euler_parameters_gimbal_lock` say where.
 
 Every function takes a single instance and broadcasts over leading batch axes (``...``); it
 works under ``jax.jit``, ``jax.vmap``, ``jax.grad`` and ``jax.jacfwd``, with finite values and
@@ -504,6 +504,11 @@ def skew(v):
 
     Returns:
       Shape ``(..., 3, 3)``, antisymmetric.
+
+    Example::
+
+        v, u = np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 0.0])
+        rot.skew(v) @ u    # the cross product v x u
     """
     v = _checked(v, (3,), "skew", "v")
     return _skew(v)
@@ -519,6 +524,11 @@ def euler_to_matrix(angles, seq="ZXZ"):
 
     Returns:
       ``A``, shape ``(..., 3, 3)``, mapping body components to global ones.
+
+    Example::
+
+        A = rot.euler_to_matrix(np.radians([30.0, 50.0, -20.0]), "ZXZ")
+        # the same as scipy's Rotation.from_euler("ZXZ", ...).as_matrix()
     """
     code = _seq_code(seq, "euler_to_matrix")
     angles = _checked(angles, (3,), "euler_to_matrix", "angles")
@@ -543,6 +553,11 @@ def euler_parameters_to_euler(p, seq="ZXZ"):
       rebuild the rotation. Lock is declared when the middle angle is within ``64 * eps`` of
       its singular value (eps of the input dtype), so the rebuilt matrix matches to ~128 eps;
       :func:`euler_parameters_gimbal_lock` says where.
+
+    Example::
+
+        p = rot.euler_to_euler_parameters(np.array([0.3, 0.5, -0.2]), "ZXZ")
+        rot.euler_parameters_to_euler(p, "ZXZ")    # [0.3, 0.5, -0.2]
     """
     code = _seq_code(seq, "euler_parameters_to_euler")
     p = _checked(p, (4,), "euler_parameters_to_euler", "p")
@@ -565,7 +580,13 @@ def euler_parameters_gimbal_lock(p, seq="ZXZ"):
 
 def matrix_gimbal_lock(A, seq="ZXZ"):
     """Where :func:`matrix_to_euler` finds the rotation matrix at gimbal lock (and sets the
-    third angle to 0): a boolean array, shape ``(...)``."""
+    third angle to 0): a boolean array, shape ``(...)``.
+
+    Example::
+
+        A = rot.euler_to_matrix(np.array([0.3, 0.0, 0.2]), "ZXZ")
+        rot.matrix_gimbal_lock(A, "ZXZ")    # True: the middle angle is 0
+    """
     code = _seq_code(seq, "matrix_gimbal_lock")
     A = _checked(A, (3, 3), "matrix_gimbal_lock", "A")
     return _matrix_to_euler(A, code)[1]
@@ -588,6 +609,11 @@ def matrix_to_euler(A, seq="ZXZ"):
     The matrix goes through :func:`matrix_to_euler_parameters` (Euler parameters
     ``[e0, e1, e2, e3]``, scalar first) and :func:`euler_parameters_to_euler`, which is accurate
     for every rotation, including near gimbal lock and near pi.
+
+    Example::
+
+        A = rot.euler_to_matrix(np.array([0.3, 0.5, -0.2]), "zyx")
+        rot.matrix_to_euler(A, "zyx")    # [0.3, 0.5, -0.2]
     """
     code = _seq_code(seq, "matrix_to_euler")
     A = _checked(A, (3, 3), "matrix_to_euler", "A")
@@ -606,6 +632,11 @@ def euler_parameters_to_matrix(p):
 
     Returns:
       ``A``, shape ``(..., 3, 3)``.
+
+    Example::
+
+        rot.euler_parameters_to_matrix(np.array([np.cos(0.2), 0.0, 0.0, np.sin(0.2)]))
+        # a rotation by 0.4 about z
     """
     p = _checked(p, (4,), "euler_parameters_to_matrix", "p")
     return _ep_to_matrix(p)
@@ -625,6 +656,10 @@ def matrix_to_euler_parameters(A):
     Returns:
       ``p``, shape ``(..., 4)``, unit, with the canonical sign ``e0 >= 0`` (and, where
       ``e0 == 0``, the first nonzero component positive).
+
+    Example::
+
+        rot.matrix_to_euler_parameters(np.eye(3))    # [1, 0, 0, 0]
     """
     A = _checked(A, (3, 3), "matrix_to_euler_parameters", "A")
     return _matrix_to_ep(A)
@@ -640,6 +675,11 @@ def euler_to_euler_parameters(angles, seq="ZXZ"):
     Returns:
       ``p``, shape ``(..., 4)``, unit, canonical sign as :func:`matrix_to_euler_parameters`
       (``e0 >= 0``), so both give the same ``p`` for the same rotation.
+
+    Example::
+
+        p = rot.euler_to_euler_parameters(np.array([np.pi / 2, 0.0, 0.0]), "ZXZ")
+        # [cos(pi/4), 0, 0, sin(pi/4)]
     """
     code = _seq_code(seq, "euler_to_euler_parameters")
     angles = _checked(angles, (3,), "euler_to_euler_parameters", "angles")
@@ -659,6 +699,11 @@ def axis_angle_to_euler_parameters(axis, angle):
     Returns:
       ``p``, shape ``(..., 4)``. The sign is not canonicalised: ``e0 < 0`` for angles beyond pi,
       so ``p`` varies continuously with ``angle``.
+
+    Example::
+
+        rot.axis_angle_to_euler_parameters(np.array([0.0, 0.0, 1.0]), np.pi / 2)
+        # [cos(pi/4), 0, 0, sin(pi/4)]
     """
     axis = _checked(axis, (3,), "axis_angle_to_euler_parameters", "axis")
     angle = _as_float(angle)
@@ -679,6 +724,12 @@ def euler_parameters_to_axis_angle(p):
       ``[0, pi]``. At angle 0 the axis is ``[1, 0, 0]``; values and gradients stay finite there.
       At angle pi the axis sign follows the canonical sign of ``p``
       (see :func:`matrix_to_euler_parameters`).
+
+    Example::
+
+        p = np.array([np.cos(0.2), 0.0, np.sin(0.2), 0.0])
+        axis, angle = rot.euler_parameters_to_axis_angle(p)
+        # axis [0, 1, 0], angle 0.4
     """
     p = _checked(p, (4,), "euler_parameters_to_axis_angle", "p")
     return _ep_to_axis_angle(p)
@@ -691,6 +742,10 @@ def normalize(v):
     works for any trailing length ``n >= 1``. The norm is computed after scaling by the largest
     entry, so tiny vectors (down to the smallest normal number) normalise correctly. The zero
     vector maps to ``[1, 0, ..., 0]`` (the identity, for Euler parameters) with a finite gradient.
+
+    Example::
+
+        rot.normalize(np.array([2.0, 0.0, 0.0, 0.0]))    # [1, 0, 0, 0]
     """
     v = _as_float(v)
     if v.ndim < 1 or v.shape[-1] < 1:
@@ -714,6 +769,12 @@ def compose_euler_parameters(p, q):
 
     Returns:
       Shape ``(..., 4)``.
+
+    Example::
+
+        p = rot.axis_angle_to_euler_parameters(np.array([1.0, 0.0, 0.0]), 0.4)
+        q = rot.axis_angle_to_euler_parameters(np.array([0.0, 1.0, 0.0]), -0.7)
+        pq = rot.compose_euler_parameters(p, q)    # A(pq) = A(p) A(q)
     """
     p = _checked(p, (4,), "compose_euler_parameters", "p")
     q = _checked(q, (4,), "compose_euler_parameters", "q")
@@ -722,21 +783,37 @@ def compose_euler_parameters(p, q):
 
 
 def conjugate_euler_parameters(p):
-    """``[e0, -e1, -e2, -e3]``: the inverse rotation of a unit ``p`` (scalar first)."""
+    """``[e0, -e1, -e2, -e3]``: the inverse rotation of a unit ``p`` (scalar first).
+
+    Example::
+
+        p = rot.axis_angle_to_euler_parameters(np.array([0.0, 1.0, 0.0]), 0.4)
+        rot.compose_euler_parameters(p, rot.conjugate_euler_parameters(p))    # [1, 0, 0, 0]
+    """
     p = _checked(p, (4,), "conjugate_euler_parameters", "p")
     return p * jnp.asarray([1.0, -1.0, -1.0, -1.0], dtype=p.dtype)
 
 
 def to_scipy_quat(p):
     """Euler parameters ``[e0, e1, e2, e3]`` (scalar first) to scipy's scalar-last quaternion
-    ``[x, y, z, w] = [e1, e2, e3, e0]``, e.g. for ``Rotation.from_quat``. Shape ``(..., 4)``."""
+    ``[x, y, z, w] = [e1, e2, e3, e0]``, e.g. for ``Rotation.from_quat``. Shape ``(..., 4)``.
+
+    Example::
+
+        rot.to_scipy_quat(np.array([1.0, 0.0, 0.0, 0.0]))    # [0, 0, 0, 1]: scalar last
+    """
     p = _checked(p, (4,), "to_scipy_quat", "p")
     return jnp.concatenate([p[..., 1:], p[..., :1]], axis=-1)
 
 
 def from_scipy_quat(q):
     """scipy's scalar-last quaternion ``[x, y, z, w]`` (``Rotation.as_quat()``) to Euler
-    parameters ``[e0, e1, e2, e3] = [w, x, y, z]`` (scalar first). Shape ``(..., 4)``."""
+    parameters ``[e0, e1, e2, e3] = [w, x, y, z]`` (scalar first). Shape ``(..., 4)``.
+
+    Example::
+
+        rot.from_scipy_quat(np.array([0.0, 0.0, 0.0, 1.0]))    # [1, 0, 0, 0]
+    """
     q = _checked(q, (4,), "from_scipy_quat", "q")
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
 
@@ -747,6 +824,11 @@ def e_matrix(p):
 
     ``omega = 2 E p_dot`` (global angular velocity), ``A = E G^T``, ``E E^T = |p|^2 I`` and
     ``E p = 0``. This is the matrix Nikravesh calls G.
+
+    Example::
+
+        p = rot.normalize(np.array([0.9, 0.1, -0.3, 0.2]))
+        rot.e_matrix(p) @ rot.g_matrix(p).T    # the rotation matrix of p
     """
     p = _checked(p, (4,), "e_matrix", "p")
     return _e_matrix(p)
@@ -758,6 +840,11 @@ def g_matrix(p):
 
     ``omega_bar = 2 G p_dot`` (body-frame angular velocity), ``A = E G^T``,
     ``G G^T = |p|^2 I`` and ``G p = 0``. This is the matrix Nikravesh calls L.
+
+    Example::
+
+        p = rot.normalize(np.array([0.9, 0.1, -0.3, 0.2]))
+        omega_body = 2 * rot.g_matrix(p) @ np.zeros(4)    # at rest
     """
     p = _checked(p, (4,), "g_matrix", "p")
     return _g_matrix(p)
@@ -777,6 +864,12 @@ def angular_velocity(p, p_dot, frame="global"):
 
     Returns:
       Shape ``(..., 3)``.
+
+    Example::
+
+        p = rot.axis_angle_to_euler_parameters(np.array([0.0, 0.0, 1.0]), 0.3)
+        p_dot = rot.euler_parameter_rates(p, np.array([0.0, 0.0, 2.0]))
+        rot.angular_velocity(p, p_dot)    # [0, 0, 2]
     """
     body = _frame_code(frame, "angular_velocity")
     p = _checked(p, (4,), "angular_velocity", "p")
@@ -798,6 +891,11 @@ def euler_parameter_rates(p, omega, frame="global"):
 
     Returns:
       Shape ``(..., 4)``.
+
+    Example::
+
+        p = rot.normalize(np.array([0.9, 0.1, -0.3, 0.2]))
+        p_dot = rot.euler_parameter_rates(p, np.array([0.3, -1.0, 2.0]))    # p . p_dot = 0
     """
     body = _frame_code(frame, "euler_parameter_rates")
     p = _checked(p, (4,), "euler_parameter_rates", "p")
@@ -821,6 +919,11 @@ def euler_rate_matrix(angles, seq="ZXZ", frame="global"):
 
     Returns:
       Shape ``(..., 3, 3)``.
+
+    Example::
+
+        B = rot.euler_rate_matrix(np.array([0.3, 0.5, -0.2]), "ZXZ")
+        omega = B @ np.array([1.0, 0.0, 0.0])    # the first rate alone turns about z
     """
     code = _seq_code(seq, "euler_rate_matrix")
     body = _frame_code(frame, "euler_rate_matrix")
@@ -851,6 +954,11 @@ def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global"):
     Returns:
       Shape ``(..., 3, 3)``. Near, but not at, lock the entries grow like ``1 / |det B|``:
       that is the true inverse. :func:`euler_rates_singular` says where ``B`` is singular.
+
+    Example::
+
+        angles = np.array([0.3, 0.5, -0.2])
+        rot.euler_rate_matrix_inverse(angles, "ZXZ") @ rot.euler_rate_matrix(angles, "ZXZ")    # I
     """
     code = _seq_code(seq, "euler_rate_matrix_inverse")
     body = _frame_code(frame, "euler_rate_matrix_inverse")
@@ -861,7 +969,13 @@ def euler_rate_matrix_inverse(angles, seq="ZXZ", frame="global"):
 def euler_rates_singular(angles, seq="ZXZ", frame="global"):
     """Where the Euler-rate matrix ``B`` is singular (gimbal lock: ``|det B| <= 32 eps``), as
     :func:`euler_rate_matrix_inverse` and :func:`angular_velocity_to_euler_rates` decide
-    (there the third rate is zero): a boolean array, shape ``(...)``."""
+    (there the third rate is zero): a boolean array, shape ``(...)``.
+
+    Example::
+
+        rot.euler_rates_singular(np.array([[0.3, 0.0, 0.1], [0.3, 0.5, 0.1]]), "ZXZ")
+        # [True, False]: ZXZ locks where the middle angle is 0
+    """
     code = _seq_code(seq, "euler_rates_singular")
     body = _frame_code(frame, "euler_rates_singular")
     angles = _checked(angles, (3,), "euler_rates_singular", "angles")
@@ -877,6 +991,11 @@ def euler_rates_to_angular_velocity(angles, angle_rates, seq="ZXZ", frame="globa
 
     Returns:
       Shape ``(..., 3)``.
+
+    Example::
+
+        rot.euler_rates_to_angular_velocity(np.zeros(3), np.array([0.0, 0.0, 2.0]), "xyz")
+        # [0, 0, 2]: at zero angles the third rate of xyz turns about z
     """
     fn = "euler_rates_to_angular_velocity"
     code, body = _seq_code(seq, fn), _frame_code(frame, fn)
@@ -898,6 +1017,12 @@ def angular_velocity_to_euler_rates(angles, omega, seq="ZXZ", frame="global"):
     Returns:
       Shape ``(..., 3)``; at gimbal lock (:func:`euler_rates_singular`) the third rate is
       zero.
+
+    Example::
+
+        angles = np.array([0.3, 0.5, -0.2])
+        rates = rot.angular_velocity_to_euler_rates(angles, np.array([0.1, 0.2, 0.3]), "ZXZ")
+        rot.euler_rates_to_angular_velocity(angles, rates, "ZXZ")    # [0.1, 0.2, 0.3]
     """
     fn = "angular_velocity_to_euler_rates"
     code, body = _seq_code(seq, fn), _frame_code(frame, fn)

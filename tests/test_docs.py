@@ -56,6 +56,14 @@ def _public_names():
     return names
 
 
+def _object(full):
+    """The object a public name points to (``jaxmb.x.y`` read attribute by attribute)."""
+    obj = jaxmb
+    for part in full.split(".")[1:]:
+        obj = getattr(obj, part)
+    return obj
+
+
 def test_public_names_have_docstrings():
     missing = []
     for full in _public_names():
@@ -87,11 +95,14 @@ def _docstring_examples():
     """(name, code) of each ``Example::`` block in the docstrings of the public names: the
     indented lines after it."""
     found = []
-    for full in _public_names():
-        module, _, name = full.rpartition(".")
-        doc = inspect.getdoc(getattr(jaxmb if module == "jaxmb" else rotations, name)) or ""
-        for block in re.findall(r"Example::\n\n((?:(?: {4}.*)?\n)+)", doc + "\n"):
-            found.append((full, textwrap.dedent(block)))
+    names = _public_names() + [f"jaxmb.mechanisms.{n}" for n in jaxmb.mechanisms.__all__] + \
+        [f"jaxmb.models.{n}" for n in jaxmb.models.__all__]
+    for full in names:
+        doc = inspect.getdoc(_object(full)) or ""
+        blocks = re.findall(r"Example[^\n]*::\n\n((?:(?: {4}.*)?\n)+)", doc + "\n")
+        # every example is found: none in a form the pattern misses
+        assert len(blocks) == len(re.findall(r"^Example[^\n]*::$", doc, re.M)), full
+        found += [(full, textwrap.dedent(block)) for block in blocks]
     return found
 
 
@@ -100,7 +111,12 @@ EXAMPLES = _docstring_examples()
 
 def test_docstring_examples_run():
     """Every docstring example runs as written (one namespace per example)."""
-    assert len(EXAMPLES) >= 8
+    names = {full for full, _ in EXAMPLES}
+    for full in ("jaxmb.solve", "jaxmb.solve_batch", "jaxmb.kinematic_analysis",
+                 "jaxmb.simulate", "jaxmb.forward_accelerations", "jaxmb.inverse_dynamics",
+                 "jaxmb.consistent_initial_state", "jaxmb.degrees_of_freedom",
+                 "jaxmb.mechanisms.Mechanism"):
+        assert full in names, full
     jax.config.update("jax_enable_x64", True)
     for full, code in EXAMPLES:
         namespace = {"jax": jax, "jnp": jax.numpy, "np": np, "jaxmb": jaxmb, "rot": rotations}

@@ -63,6 +63,34 @@ def test_saddle_statuses_redundant_singular_nonfinite():
     assert int(out.status) == DynamicsStatus.NONFINITE and np.isfinite(np.asarray(out.q_ddot)).all()
 
 
+def test_redundant_by_default_from_the_structure_and_told_where_only_values_show_it():
+    m = models.pendulum()
+    base = m.dynamics
+    times = np.linspace(0.0, 0.3, 4)
+
+    def doubled(q, t, p):  # the pin written twice: its rows repeat, which the structure shows
+        c = m.constraints(q, t, p)
+        return jnp.concatenate([c, c])
+
+    def scaled(q, t, p):  # the pin and twice the pin in one row each: full structural rank
+        c = m.constraints(q, t, p)
+        return jnp.stack([c[0], c[1], c[0] + 2.0 * c[1]])
+
+    twice = jaxmb.Dynamics(doubled, base.mass_matrix, base.forces)
+    eager = jaxmb.simulate(twice, m.q0, m.q_dot0, times, m.params)
+    jitted = jax.jit(lambda q0: jaxmb.simulate(twice, q0, m.q_dot0, times, m.params))(m.q0)
+    for sim in (eager, jitted):
+        assert (np.asarray(sim.status) == DynamicsStatus.REDUNDANT).all() and sim.ok.all()
+    np.testing.assert_allclose(np.asarray(eager.q), np.asarray(jitted.q), rtol=0, atol=1e-14)
+    hidden = jaxmb.Dynamics(scaled, base.mass_matrix, base.forces)
+    with pytest.raises(ValueError, match="1 dependent row.*pass redundant=True"):
+        jaxmb.simulate(hidden, m.q0, m.q_dot0, times, m.params)
+    traced = jax.jit(lambda q0: jaxmb.simulate(hidden, q0, m.q_dot0, times, m.params))(m.q0)
+    assert int(traced.status[0]) == DynamicsStatus.SINGULAR and not traced.ok.any()
+    told = jaxmb.simulate(hidden, m.q0, m.q_dot0, times, m.params, redundant=True)
+    np.testing.assert_allclose(np.asarray(told.q), np.asarray(eager.q), atol=1e-12)
+
+
 def test_forward_and_inverse_dynamics_under_jit_vmap_and_grad():
     m = models.double_pendulum(angles=(0.4, 1.1))
     dyn = m.dynamics

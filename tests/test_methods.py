@@ -136,6 +136,20 @@ def test_a_stationary_point_is_a_local_minimum_only_where_c_curves_upward():
         at_saddle = jaxmb.solve_batch(saddle, guesses, method=method)
         status = np.asarray(at_saddle.status)
         assert status[2] == Status.SINGULAR_JACOBIAN and (status[:2] == Status.CONVERGED).all()
+    # more equations than coordinates: a maximum where C_q has full column rank is neither a
+    # minimum nor singular, and the method goes on to its step limit
+    over = lambda q, t: jnp.stack([q[0], 1.0 - q[0] ** 2])  # noqa: E731
+    stuck = jaxmb.solve(over, jnp.zeros(1), method="lm", max_steps=20)
+    assert int(stuck.status) == Status.MAX_STEPS and int(stuck.steps) == 20
+    # ten coordinates: the Hessian's test by LAPACK's Cholesky factorisation
+    def tall(top):
+        return lambda q, t: jnp.concatenate([top(q[0])[None], q[1:]])
+    ten = np.zeros((2, 10))
+    ten[1, 0] = 0.4
+    assert list(np.asarray(jaxmb.solve_batch(tall(lambda x: 1.0 - x**2), ten).status)) == [
+        Status.SINGULAR_JACOBIAN, Status.CONVERGED]
+    assert (np.asarray(jaxmb.solve_batch(tall(lambda x: x**2 + 1.0), ten).status)
+            == Status.LOCAL_MINIMUM).all()
     # the same answer from one guess, eagerly and under jit and vmap
     one = jaxmb.solve(maximum, jnp.array([0.0, 0.3]))
     jitted = jax.jit(lambda q: jaxmb.solve(maximum, q).status)(jnp.array([0.0, 0.3]))

@@ -514,7 +514,10 @@ def test_solve_batch_with_one_parameter_set_per_guess():
     q0s = np.tile([4.0, 0.8], (B, 1))
     q0s[3] = np.nan  # fails alone
     params = {"c": c, "h": h}
-    sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, params, batch_params=True, chunk_size=4)
+    done = []
+    sols = jaxmb.solve_batch(m.constraints, q0s, 0.0, params, batch_params=True, chunk_size=4,
+                             progress=lambda k, total: done.append((k, total)))
+    assert done == [(4, 11), (8, 11), (11, 11)]
     good = np.arange(B) != 3
     assert list(np.asarray(sols.ok)) == list(good)
     assert int(sols.status[3]) == Status.NONFINITE
@@ -533,6 +536,8 @@ def test_solve_batch_with_one_parameter_set_per_guess():
     np.testing.assert_allclose(np.asarray(grad), h[good] / np.hypot(c, h)[good], rtol=1e-12)
     with pytest.raises(ValueError, match="leading axis of length B = 11"):
         jaxmb.solve_batch(m.constraints, q0s, 0.0, {"c": c[:3], "h": h}, batch_params=True)
+    with pytest.raises(ValueError, match="one after another on one device"):
+        jaxmb.solve_batch(m.constraints, q0s, 0.0, params, batch_params=True, threads=2)
 
 
 def test_old_spellings_name_their_replacements():

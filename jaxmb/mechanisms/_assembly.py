@@ -438,8 +438,9 @@ class Mechanism:
                  planar.translational(mech.ground, slider, (0, 0), (0, 0), axis_i=(1, 0)),
                  planar.angle_driver(crank, lambda t, p: p["omega"] * t))
         cons = mech.constraints          # a jaxmb.Constraints of fn(q, t, params)
-        res = jaxmb.kinematic_analysis(cons, mech.initial_guess(), times,
+        res = jaxmb.kinematic_analysis(cons, mech.initial_guess(), np.linspace(0.0, 1.0, 21),
                                        {"crank": 0.2, "rod": 0.5, "omega": 2.0})
+        assert res.ok.all()
     """
 
     def __init__(self, kind: str = "planar", name: str = "mechanism",

@@ -19,9 +19,10 @@ A lane whose gradient of |C|^2 vanishes while C does not (every column of J at m
 cosine from C) sits at a local minimum that is not a root, and stops with
 ``Status.LOCAL_MINIMUM``; so does one whose damping has grown past any step that rounding lets
 decrease |C|. Such a stop is a minimum only where |C|^2 curves upward in every direction (its
-Hessian, J^T J + sum_i C_i grad^2 C_i, positive semidefinite): at a maximum or a saddle of |C|,
-where the gradient can vanish off a root only because J is singular, the lane stops with
-``Status.SINGULAR_JACOBIAN`` instead.
+Hessian, J^T J + sum_i C_i grad^2 C_i, positive semidefinite). At a maximum or a saddle of |C|
+with J singular (with m <= n equations the gradient J^T C can vanish off a root only so) the
+lane stops with ``Status.SINGULAR_JACOBIAN``; one where J has full column rank (m > n) is no
+stop at all and the lane goes on (to MAX_STEPS if it stays there).
 """
 
 from __future__ import annotations
@@ -89,17 +90,30 @@ def _positive_definite(A):
     return ok
 
 
-def _is_minimum(f, mode, q):
-    """Whether |C|^2 has a local minimum at one lane's stationary point q: its Hessian there is
-    positive semidefinite, to within sqrt(eps) of its largest entry (a valley of minima, as
-    the least-squares points of inconsistent linear equations, counts)."""
-    n = q.shape[0]
+def _semidefinite(A):
+    """Whether one lane's symmetric A is positive semidefinite, to within sqrt(eps) of its
+    largest entry."""
+    n = A.shape[0]
+    scale = jnp.max(jnp.abs(A)) if n else jnp.zeros((), A.dtype)
+    tau = jnp.sqrt(jnp.finfo(A.dtype).eps) * jnp.where(scale > 0, scale, 1.0)
+    return _positive_definite(A + tau * jnp.eye(n, dtype=A.dtype))
+
+
+def _stationary_kind(f, mode, q):
+    """(minimum, singular) at one lane's stationary point q of |C|^2: whether its Hessian there
+    is positive semidefinite (a valley of minima, as the least-squares points of inconsistent
+    linear equations, counts), and whether J is singular (rank below min(m, n))."""
     # the Jacobian of the gradient J^T C, each taken as C_q is (``mode``)
+    J = jacobian_of(f, q, mode)
     H = jacobian_of(lambda x: jacobian_of(f, x, mode).T @ f(x), q, mode)
-    H = 0.5 * (H + H.T)
-    scale = jnp.max(jnp.abs(H)) if n else jnp.zeros((), q.dtype)
+    minimum = _semidefinite(0.5 * (H + H.T)) | ~jnp.all(jnp.isfinite(H))
+    m, n = J.shape
+    if m <= n:  # J^T C = 0 with C != 0: the rows of J are dependent
+        return minimum, jnp.ones((), bool)
+    JtJ = J.T @ J  # full column rank: J^T J positive definite, not merely semidefinite
+    scale = jnp.max(jnp.abs(JtJ))
     tau = jnp.sqrt(jnp.finfo(q.dtype).eps) * jnp.where(scale > 0, scale, 1.0)
-    return _positive_definite(H + tau * jnp.eye(n, dtype=q.dtype)) | ~jnp.all(jnp.isfinite(H))
+    return minimum, ~_positive_definite(JtJ - tau * jnp.eye(n, dtype=q.dtype))
 
 
 def _lm_lane(f, max_iter, gtol, q, k, status, residual_norm, step_norm, ext: LM, r, rnorm,
@@ -180,11 +194,17 @@ def lm_pass(f, mode, opts, st, r, rnorm, r_finite, tolerance):
     # a lane that has just stopped for a vanishing gradient: a minimum, or a maximum or saddle
     # of |C| (checked only when some lane stopped so, since it costs a Hessian per lane)
     fresh = (status == Status.LOCAL_MINIMUM) & (st.status == RUNNING)
-    status = jax.lax.cond(
-        jnp.any(fresh),
-        lambda: jnp.where(fresh & ~lanes(lambda q_: _is_minimum(f, mode, q_))(q),
-                          jnp.int32(Status.SINGULAR_JACOBIAN), status),
-        lambda: status)
+
+    def reclassify():
+        minimum, singular = lanes(lambda q_: _stationary_kind(f, mode, q_))(q)
+        not_minimum = fresh & ~minimum
+        # a lane that goes on counts the pass, so that it ends at max_steps
+        on = not_minimum & ~singular
+        return (jnp.where(not_minimum, jnp.where(singular, jnp.int32(Status.SINGULAR_JACOBIAN),
+                                                 jnp.int32(RUNNING)), status),
+                k + on.astype(k.dtype))
+
+    status, k = jax.lax.cond(jnp.any(fresh), reclassify, lambda: (status, k))
     new = st._replace(q=q, q_prev=jnp.where((q != st.q).any(axis=1, keepdims=True), st.q,
                                             st.q_prev),
                       k=k, status=status, residual_norm=residual_norm, step_norm=step_norm,

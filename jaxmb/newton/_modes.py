@@ -33,7 +33,7 @@ def unique_solutions(sols: Solution, atol: float = 1e-6, angles=None):
         m = jaxmb.models.four_bar()
         q0s = m.q0 + np.random.default_rng(1).normal(size=(200, m.q0.size))
         modes, counts = jaxmb.unique_solutions(jaxmb.solve_batch(m.constraints, q0s, 0.0,
-                                                                 m.params), angles=[0, 1, 2])
+                                                                 m.params), angles=[2, 5, 8])
     """
     if is_traced(sols):
         raise TypeError("unique_solutions reads the values of a Solution: call it on a "

@@ -29,9 +29,15 @@ from ._kernel import (
     resolve_tolerances,
     run_phases,
 )
-from ._scheduler import DEFAULT_MEMORY, chunk_threads, lanes_per_chunk, run_batch
+from ._scheduler import (
+    DEFAULT_MEMORY,
+    _progress_reporter,
+    chunk_threads,
+    lanes_per_chunk,
+    run_batch,
+)
 from ._sharding import batch_params_axis, resolve_devices
-from ._types import Solution, Status
+from ._types import RUNNING, Solution, Status
 
 __all__ = ["options", "solve", "solve_batch"]
 
@@ -158,9 +164,10 @@ def solve_batch(fn_or_cons, q0s, t=0.0, params=None, *, batch_params: bool = Fal
     opts = options(atol, rtol, max_steps, damped, method)
     t = time_scalar(t, q0s.dtype)
     if batch_params_axis(params, q0s.shape[0], batch_params) == 0:
-        if mesh is not None:
-            raise ValueError("batch_params=True runs on one device: pass devices=None (or "
-                             "split the batch over devices yourself)")
+        if mesh is not None or threads not in (None, 1):
+            raise ValueError("batch_params=True runs its chunks one after another on one "
+                             "device: leave devices and threads at None, and give q0s on one "
+                             "device")
         return _per_guess_params_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver,
                                        chunk_size, memory_budget, progress)
     if is_traced(q0s, t, params) or staging():
@@ -206,18 +213,21 @@ def _per_guess_params_solve(cons, opts, q0s, t, params, atol, rtol, linear_solve
         lanes = lanes_per_chunk(solver, q0s.dtype.itemsize, memory_budget or DEFAULT_MEMORY)
     else:
         lanes = positive_int(chunk_size, "chunk_size")
-    lanes = max(1, min(lanes, B))
+    # a power of two, as the scheduler's chunks: a new B reuses the compiled program
+    lanes = max(1, min(lanes, 1 << max(B - 1, 0).bit_length()))
     params = jax.tree_util.tree_map(np.asarray, params)
-    report = progress if callable(progress) else None
+    report = _progress_reporter(progress, B)
+    status = np.full(B, RUNNING, np.int32)
+    chunks = range(0, B, lanes)
     parts = []
-    for start in range(0, B, lanes):
+    for i, start in enumerate(chunks):
         rows = np.arange(start, start + lanes).clip(max=B - 1)  # the last chunk padded
         sol = _per_guess_jit(cons, solver, opts, jnp.asarray(q0s[rows]), t,
                              jax.tree_util.tree_map(lambda x, r=rows: x[r], params), atol, rtol)
         count = min(lanes, B - start)
         parts.append([np.asarray(a)[:count] for a in sol])
-        if report is not None:
-            report(min(start + lanes, B), B)
+        status[start:start + count] = parts[-1][1]
+        report(1, i + 1, len(chunks), status)
     if not parts:
         return _per_guess_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
     return Solution(*(jax.device_put(np.concatenate(f)) for f in zip(*parts, strict=True)))
@@ -262,7 +272,8 @@ solve_batch.__doc__ = """Solve C(q, t) = 0 from many initial guesses ``q0s`` of 
       batch_params: ``True``: every leaf of ``params`` has a leading axis of length B, one
         parameter set per guess (a design sweep); the guesses then run in chunks of
         ``chunk_size`` through one compiled program, the guesses of a chunk together until
-        the slowest of them stops, on one device.""" + \
+        the slowest of them stops, one chunk after another on one device (``threads`` and
+        ``devices`` do not apply).""" + \
     _OPTIONS_DOC + """
       chunk_size: guesses per kernel call; default from ``memory_budget``, at most 4096.
       memory_budget: bytes the working set of one chunk may take (default 256 MiB); sets the

@@ -21,11 +21,23 @@ class _StatusType(enum.EnumMeta):
 
     _RENAMED = {"MAX_ITERATIONS": "MAX_STEPS"}
 
+    @staticmethod
+    def _renamed(name):
+        return (f"Status.{name} was renamed: use Status.{_StatusType._RENAMED[name]} (see "
+                f"docs/changelog.md)")
+
     def __getattr__(cls, name):
         if name in _StatusType._RENAMED:
-            raise AttributeError(f"Status.{name} was renamed: use Status."
-                                 f"{_StatusType._RENAMED[name]} (see docs/changelog.md)")
-        raise AttributeError(name)
+            raise AttributeError(_StatusType._renamed(name))
+        parent = getattr(super(), "__getattr__", None)  # EnumType has one on Python 3.11
+        if parent is None:
+            raise AttributeError(name)
+        return parent(name)
+
+    def __getitem__(cls, name):
+        if name in _StatusType._RENAMED:
+            raise KeyError(_StatusType._renamed(name))
+        return super().__getitem__(name)
 
 
 class Status(enum.IntEnum, metaclass=_StatusType):
@@ -118,6 +130,10 @@ def default_tolerances(dtype) -> tuple[float, float]:
     float64: about 2.2e-15; float32: about 1.2e-6. A solve stops when
     ``max|C| <= atol + rtol * scale`` with ``scale = ||C_q||_inf * max(1, ||q||_inf)``, the size
     of the terms whose rounding the residual carries.
+
+    Example::
+
+        atol, rtol = jaxmb.default_tolerances(np.float32)    # about 1.2e-6 each
     """
     eps = float(jnp.finfo(dtype).eps)
     return 10 * eps, 10 * eps

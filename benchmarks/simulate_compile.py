@@ -1,0 +1,66 @@
+"""The first ``simulate`` of a model in a fresh process (compile and all) and the warm run after.
+
+Each model runs in its own Python process, with JAX's persistent compilation cache off, so the
+first call pays the whole trace, lowering and compile; then five warm calls (median). Printed
+per model: the first call, XLA's compile time within it (``jax.monitoring``), the warm
+median, the accepted steps and the final q (to check that two settings agree).
+
+    python benchmarks/simulate_compile.py
+    JAXMB_DISABLE=buffering python benchmarks/simulate_compile.py   # a speed device off
+
+float64, 101 output times; the double pendulum over 10 s, the heavy top over 1 s, Andrews'
+squeezer (undriven, as the IVP test set has it) over 0.03 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+MODELS = {"double_pendulum": ({}, 10.0), "heavy_top": ({}, 1.0),
+          "andrews_squeezer": ({"driven": False}, 0.03)}
+
+_CHILD = r"""
+import json, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import jaxmb
+compile_s = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda e, d, **kw: compile_s.append(d) if e.endswith("backend_compile_duration") else None)
+name, kwargs, T = sys.argv[1], json.loads(sys.argv[2]), float(sys.argv[3])
+m = getattr(jaxmb.models, name)(**kwargs)
+times = np.linspace(0.0, T, 101)
+def run():
+    t0 = time.perf_counter()
+    r = jax.block_until_ready(jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params))
+    return time.perf_counter() - t0, r
+first, r = run()
+xla = sum(compile_s)
+warm = sorted(run()[0] for _ in range(5))[2]
+print(json.dumps(dict(first=first, xla=xla, warm=warm, steps=int(r.steps),
+                      q_end=[float(x) for x in np.asarray(r.q[-1])[:3]])))
+"""
+
+
+def main():
+    env = dict(os.environ, JAXMB_NO_CACHE="1")
+    env.pop("JAXMB_CACHE_DIR", None)
+    print(f"JAXMB_DISABLE={os.environ.get('JAXMB_DISABLE', '')!r}")
+    print("| model | first call | XLA compile | warm | steps | q(T)[:3] |")
+    print("| --- | --: | --: | --: | --: | --- |")
+    for name, (kwargs, T) in MODELS.items():
+        out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T)],
+                             env=env,
+                             capture_output=True, text=True, check=True)
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        q = ", ".join(f"{x:.12g}" for x in r["q_end"])
+        print(f"| {name} | {r['first']:.2f} s | {r['xla']:.2f} s | {1e3 * r['warm']:.1f} ms "
+              f"| {r['steps']} | {q} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
