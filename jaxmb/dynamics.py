@@ -172,6 +172,15 @@ def _state_summary(status, what) -> str:
     return "\n".join(lines)
 
 
+def _ok_property(doc):
+    return property(lambda self: _reached(self.status), doc=doc)
+
+
+def _summary_of_a_state(self) -> str:
+    """A readable account of the status (eagerly: it reads the values)."""
+    return _state_summary(self.status, "states")
+
+
 class Accelerations(NamedTuple):
     """Result of :func:`forward_accelerations`, a pytree (under ``vmap``, a batch axis first).
 
@@ -186,14 +195,8 @@ class Accelerations(NamedTuple):
     lam: Any
     status: Any
 
-    @property
-    def ok(self):
-        """Boolean: OK or REDUNDANT (q_ddot is determined)."""
-        return _reached(self.status)
-
-    def summary(self) -> str:
-        """A readable account of the status (eagerly: it reads the values)."""
-        return _state_summary(self.status, "states")
+    ok = _ok_property("Boolean: OK or REDUNDANT (q_ddot is determined).")
+    summary = _summary_of_a_state
 
 
 class Reactions(NamedTuple):
@@ -209,14 +212,8 @@ class Reactions(NamedTuple):
     lam: Any
     status: Any
 
-    @property
-    def ok(self):
-        """Boolean: OK or REDUNDANT (lam balances the motion)."""
-        return _reached(self.status)
-
-    def summary(self) -> str:
-        """A readable account of the status (eagerly: it reads the values)."""
-        return _state_summary(self.status, "states")
+    ok = _ok_property("Boolean: OK or REDUNDANT (lam balances the motion).")
+    summary = _summary_of_a_state
 
 
 class InitialState(NamedTuple):
@@ -234,14 +231,8 @@ class InitialState(NamedTuple):
     q_dot: Any
     status: Any
 
-    @property
-    def ok(self):
-        """Boolean: the state is on the constraints."""
-        return _reached(self.status)
-
-    def summary(self) -> str:
-        """A readable account of the status (eagerly: it reads the values)."""
-        return _state_summary(self.status, "states")
+    ok = _ok_property("Boolean: the state is on the constraints.")
+    summary = _summary_of_a_state
 
 
 # --------------------------------------------------------------------------------------------

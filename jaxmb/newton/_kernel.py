@@ -452,9 +452,15 @@ def run_phases(cons, solver, opts: Options, q0s, t, params, atol, rtol) -> State
     st = run_lanes(cons, solver, first, init_state(q0s, first), t, params, atol, rtol, done)
     for later in rest:
         hand = st.status == HANDOFF
-        out = run_lanes(cons, solver, later, restart(st.status, st.k, q0s, later), t, params,
-                        atol, rtol, done)
-        st = merge_lanes(hand, out, st)
+
+        def run_later(st=st, hand=hand, later=later):
+            out = run_lanes(cons, solver, later, restart(st.status, st.k, q0s, later), t,
+                            params, atol, rtol, done)
+            return merge_lanes(hand, out, st)
+
+        # only when a lane was handed on: a phase costs an evaluation of C and C_q even with
+        # no lane to run (a kinematic sweep's time, where Newton converges, skips it)
+        st = jax.lax.cond(jnp.any(hand), run_later, lambda st=st: st)
     return st
 
 
