@@ -82,19 +82,30 @@ def default_singular_tol(dtype) -> float:
 # velocities and accelerations at one configuration
 
 
-@kernel(static_argnames=("cons",))
-def _velocities_jit(cons, q, t, params):
-    J = cons.C_q(q, t, params)
-    return _factor(J)(cons.velocity_rhs(q, t, params))
+def _where_regular(J, x, singular_tol):
+    """x, or NaN where J is numerically singular (the lock rule of the sweeps)."""
+    return jnp.where(solvers.rcond(J) >= singular_tol, x, jnp.nan)
 
 
 @kernel(static_argnames=("cons",))
-def _accelerations_jit(cons, q, q_dot, t, params):
+def _velocities_jit(cons, q, t, params, singular_tol):
     J = cons.C_q(q, t, params)
-    return _factor(J)(cons.acceleration_rhs(q, q_dot, t, params))
+    return _where_regular(J, _factor(J)(cons.velocity_rhs(q, t, params)), singular_tol)
 
 
-def velocities(fn_or_cons, q, t=0.0, params=None):
+@kernel(static_argnames=("cons",))
+def _accelerations_jit(cons, q, q_dot, t, params, singular_tol):
+    J = cons.C_q(q, t, params)
+    return _where_regular(J, _factor(J)(cons.acceleration_rhs(q, q_dot, t, params)),
+                          singular_tol)
+
+
+def _singular_tol(singular_tol, dtype):
+    nonnegative(singular_tol=singular_tol)
+    return default_singular_tol(dtype) if singular_tol is None else singular_tol
+
+
+def velocities(fn_or_cons, q, t=0.0, params=None, *, singular_tol=None):
     """Velocities q_dot from C_q q_dot = nu = -C_t at a solved configuration q.
 
     Args:
@@ -102,13 +113,15 @@ def velocities(fn_or_cons, q, t=0.0, params=None):
       q: a configuration that satisfies C(q, t) = 0, shape ``(n,)``.
       t: time (scalar).
       params: pytree passed to ``fn`` (omit for ``fn(q, t)``).
+      singular_tol: C_q counts as singular where the reciprocal condition number of the
+        equilibrated C_q is below this (``None``: :func:`default_singular_tol` of q's dtype),
+        the rule by which :func:`kinematic_analysis` flags a lock.
 
     Returns:
       ``q_dot``, shape ``(n,)``, in q's dtype. Square systems are solved by LU; a redundant
       system (m > n) by least squares, an underdetermined one (m < n) by the minimum-norm
-      solution (the velocities are then not unique: add drivers). At a singular C_q (a locked
-      configuration) the result is not finite or meaningless: :func:`kinematic_analysis`
-      reports such times.
+      solution (the velocities are then not unique: add drivers). Where C_q is singular (a
+      locked configuration, where the velocities are unbounded) every entry is NaN.
 
     Jit-compiled; works under ``jit``, ``vmap`` and ``grad``.
 
@@ -121,20 +134,23 @@ def velocities(fn_or_cons, q, t=0.0, params=None):
     """
     cons = as_constraints(fn_or_cons)
     q = coordinates(q)
-    return _velocities_jit(cons, q, time_scalar(t, q.dtype), params)
+    return _velocities_jit(cons, q, time_scalar(t, q.dtype), params,
+                           _singular_tol(singular_tol, q.dtype))
 
 
-def accelerations(fn_or_cons, q, q_dot, t=0.0, params=None):
+def accelerations(fn_or_cons, q, q_dot, t=0.0, params=None, *, singular_tol=None):
     """Accelerations q_ddot from C_q q_ddot = gamma at a configuration q with velocities q_dot.
 
     ``gamma = -(C_q q_dot)_q q_dot - 2 C_qt q_dot - C_tt`` (:meth:`Constraints.acceleration_rhs`,
     two nested jvps, no Hessian). ``q`` must satisfy C = 0 and ``q_dot`` the velocity equations
-    (e.g. from :func:`velocities`). Shapes, solvers and transformations as :func:`velocities`.
+    (e.g. from :func:`velocities`). Shapes, solvers, ``singular_tol`` (NaN where C_q is
+    singular) and transformations as :func:`velocities`.
     """
     cons = as_constraints(fn_or_cons)
     q = coordinates(q)
     q_dot = like(q_dot, q, "q_dot")
-    return _accelerations_jit(cons, q, q_dot, time_scalar(t, q.dtype), params)
+    return _accelerations_jit(cons, q, q_dot, time_scalar(t, q.dtype), params,
+                              _singular_tol(singular_tol, q.dtype))
 
 
 # --------------------------------------------------------------------------------------------

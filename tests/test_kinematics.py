@@ -337,6 +337,26 @@ def test_bad_arguments_raise(kwargs, match):
         jaxmb.kinematic_analysis(m.constraints, q0, times, m.params, **args)
 
 
+def test_rates_are_nan_where_c_q_is_singular_eagerly_and_under_jit():
+    """Task 4 at r = 0: C_q's first row is zero, so the rates are unbounded there."""
+    m = models.seed_task4()
+    at_lock, regular = jnp.array([0.0, 0.5]), jnp.array([5.0, np.arctan2(4.0, 3.0)])
+    for fn in (lambda q: jaxmb.velocities(m.constraints, q, 0.0, m.params),
+               jax.jit(lambda q: jaxmb.velocities(m.constraints, q, 0.0, m.params)),
+               lambda q: jaxmb.accelerations(m.constraints, q, jnp.ones(2), 0.0, m.params)):
+        assert np.isnan(np.asarray(fn(at_lock))).all()
+        assert np.isfinite(np.asarray(fn(regular))).all()
+    rates = jax.vmap(lambda q: jaxmb.velocities(m.constraints, q, 0.0, m.params))(
+        jnp.stack([at_lock, regular]))
+    assert np.isnan(np.asarray(rates[0])).all() and np.isfinite(np.asarray(rates[1])).all()
+    # the threshold is the caller's: above any reciprocal condition number (at most 1),
+    # every configuration counts as singular
+    assert np.isnan(np.asarray(jaxmb.velocities(m.constraints, regular, 0.0, m.params,
+                                                singular_tol=2.0))).all()
+    with pytest.raises(ValueError, match="singular_tol"):
+        jaxmb.velocities(m.constraints, regular, 0.0, m.params, singular_tol=-1.0)
+
+
 def test_velocities_argument_errors():
     m = models.slider_crank()
     with pytest.raises(ValueError, match=r"q must be a 1-D array of shape \(n,\)"):
