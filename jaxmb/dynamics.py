@@ -26,8 +26,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import sparse
-from scipy.sparse import csgraph
 
 from . import solvers
 from ._compile import kernel
@@ -288,14 +286,8 @@ def _is_redundant(dyn, q, t, params, redundant) -> bool:
     if redundant is not None:
         return bool(redundant)
     cons = dyn.constraints
-    pattern = solvers.structure(cons, q, t, params).pattern
-    m, n = pattern.shape
-    if m == 0:
-        return False
-    if m > n:
-        return True
-    matched = csgraph.maximum_bipartite_matching(sparse.csr_matrix(pattern), perm_type="column")
-    if np.sum(matched >= 0) < m:
+    s = solvers.structure(cons, q, t, params)
+    if s.rank < s.m:  # more rows than coordinates among them
         return True
     if not is_traced(q, t, params):  # what the structure cannot show, the values can
         extra = int(degrees_of_freedom(cons, q, t, params).redundant)
@@ -487,15 +479,14 @@ class Simulation(NamedTuple):
     @property
     def ok(self):
         """Boolean per time: reached, with determined accelerations."""
-        return (self.status == DynamicsStatus.OK) | (self.status == DynamicsStatus.REDUNDANT)
+        return _reached(self.status)
 
     def summary(self) -> str:
         """A readable account of the run (eagerly: it reads the values)."""
         status = np.asarray(self.status)
         if status.ndim > 1:  # a batch of runs
             status = status.reshape(-1, status.shape[-1])
-            ok = np.all((status == DynamicsStatus.OK) | (status == DynamicsStatus.REDUNDANT),
-                        axis=1)
+            ok = np.all(_reached(status), axis=1)
             lines = [f"{int(ok.sum())} of {status.shape[0]} trajectories reached every time."]
             for s in DynamicsStatus:
                 c = int(np.sum(status[~ok, -1] == s))
@@ -505,7 +496,7 @@ class Simulation(NamedTuple):
             lines.append(f"Largest constraint drift max|C|: {np.nanmax(drift):.2e}.")
             return "\n".join(lines)
         t = np.asarray(self.t)
-        ok = (status == DynamicsStatus.OK) | (status == DynamicsStatus.REDUNDANT)
+        ok = _reached(status)
         N = status.size
         lines = [f"{int(ok.sum())} of {N} times reached, t from {t[0]:.6g} to "
                  f"{t[ok][-1] if ok.any() else t[0]:.6g}; {int(self.steps)} steps, "

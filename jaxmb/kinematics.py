@@ -101,6 +101,7 @@ def _accelerations_jit(cons, q, q_dot, t, params, singular_tol):
 
 
 def _singular_tol(singular_tol, dtype):
+    """``singular_tol``, checked; None: :func:`default_singular_tol` of the dtype."""
     nonnegative(singular_tol=singular_tol)
     return default_singular_tol(dtype) if singular_tol is None else singular_tol
 
@@ -446,15 +447,10 @@ def _check_options(dtype, times, atol, rtol, max_steps, method, damped, predicto
                          f"{times.shape}")
     times = times.astype(dtype)
     opts = options(atol, rtol, max_steps, damped, method)
-    if linear_solver not in solvers.LINEAR_SOLVERS:
-        raise ValueError(f"linear_solver must be one of {solvers.LINEAR_SOLVERS}, got "
-                         f"{linear_solver!r}")
+    solvers.check_name(linear_solver)
     if predictor not in _PREDICTORS:
         raise ValueError(f"predictor must be one of {_PREDICTORS}, got {predictor!r}")
-    nonnegative(singular_tol=singular_tol)
-    if singular_tol is None:
-        singular_tol = default_singular_tol(dtype)
-    return times, opts, singular_tol
+    return times, opts, _singular_tol(singular_tol, dtype)
 
 
 def _batch_sweeps(cons, q0s, times, params, params_axis, atol, rtol, opts, predictor,

@@ -90,30 +90,31 @@ def _positive_definite(A):
     return ok
 
 
-def _semidefinite(A):
-    """Whether one lane's symmetric A is positive semidefinite, to within sqrt(eps) of its
-    largest entry."""
+def _definite_within(A, sign):
+    """Whether one lane's symmetric A shifted by ``sign`` sqrt(eps) times its largest entry is
+    positive definite: ``sign = 1`` tests semidefinite to within rounding, ``-1`` definite by
+    a margin."""
     n = A.shape[0]
     scale = jnp.max(jnp.abs(A)) if n else jnp.zeros((), A.dtype)
     tau = jnp.sqrt(jnp.finfo(A.dtype).eps) * jnp.where(scale > 0, scale, 1.0)
-    return _positive_definite(A + tau * jnp.eye(n, dtype=A.dtype))
+    return _positive_definite(A + sign * tau * jnp.eye(n, dtype=A.dtype))
 
 
 def _stationary_kind(f, mode, q):
     """(minimum, singular) at one lane's stationary point q of |C|^2: whether its Hessian there
     is positive semidefinite (a valley of minima, as the least-squares points of inconsistent
     linear equations, counts), and whether J is singular (rank below min(m, n))."""
-    # the Jacobian of the gradient J^T C, each taken as C_q is (``mode``)
-    J = jacobian_of(f, q, mode)
-    H = jacobian_of(lambda x: jacobian_of(f, x, mode).T @ f(x), q, mode)
-    minimum = _semidefinite(0.5 * (H + H.T)) | ~jnp.all(jnp.isfinite(H))
+    def gradient(x):  # J^T C, and J (at q, the aux), each Jacobian taken as C_q is
+        J = jacobian_of(f, x, mode)
+        return J.T @ f(x), J
+
+    H, J = jacobian_of(gradient, q, mode, has_aux=True)
+    minimum = _definite_within(0.5 * (H + H.T), 1.0) | ~jnp.all(jnp.isfinite(H))
     m, n = J.shape
     if m <= n:  # J^T C = 0 with C != 0: the rows of J are dependent
         return minimum, jnp.ones((), bool)
-    JtJ = J.T @ J  # full column rank: J^T J positive definite, not merely semidefinite
-    scale = jnp.max(jnp.abs(JtJ))
-    tau = jnp.sqrt(jnp.finfo(q.dtype).eps) * jnp.where(scale > 0, scale, 1.0)
-    return minimum, ~_positive_definite(JtJ - tau * jnp.eye(n, dtype=q.dtype))
+    # full column rank: J^T J positive definite, not merely semidefinite
+    return minimum, ~_definite_within(J.T @ J, -1.0)
 
 
 def _lm_lane(f, max_iter, gtol, q, k, status, residual_norm, step_norm, ext: LM, r, rnorm,

@@ -38,7 +38,6 @@ def unique_solutions(sols: Solution, atol: float = 1e-6, angles=None):
     if is_traced(sols):
         raise TypeError("unique_solutions reads the values of a Solution: call it on a "
                         "concrete one, outside jit")
-    tol = atol
     q = np.asarray(sols.q)
     if q.ndim != 2:
         raise ValueError(f"unique_solutions expects a batched Solution with q of shape (B, n), "
@@ -56,8 +55,8 @@ def unique_solutions(sols: Solution, atol: float = 1e-6, angles=None):
     if q.shape[0] == 0:
         return np.zeros((0, n)), np.zeros((0,), np.int64)
 
-    # Coarse pass: identical cells of a tol-sized grid; then merge neighbouring cells greedily.
-    keys = np.floor(q / tol).astype(np.int64)
+    # Coarse pass: identical cells of an atol-sized grid; then merge neighbouring cells.
+    keys = np.floor(q / atol).astype(np.int64)
     _, first, cell_counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
     reps = q[first]
     order = np.argsort(-cell_counts, kind="stable")
@@ -68,7 +67,7 @@ def unique_solutions(sols: Solution, atol: float = 1e-6, angles=None):
             continue
         d = reps - reps[c]
         d[:, ang] = (d[:, ang] + np.pi) % (2 * np.pi) - np.pi
-        near = (np.max(np.abs(d), axis=1) <= tol) & (group_of_cell < 0)
+        near = (np.max(np.abs(d), axis=1) <= atol) & (group_of_cell < 0)
         group_of_cell[near] = len(centres)
         centres.append(reps[c])
         counts.append(int(cell_counts[near].sum()))

@@ -213,24 +213,25 @@ def _per_guess_params_solve(cons, opts, q0s, t, params, atol, rtol, linear_solve
         lanes = lanes_per_chunk(solver, q0s.dtype.itemsize, memory_budget or DEFAULT_MEMORY)
     else:
         lanes = positive_int(chunk_size, "chunk_size")
+    if B == 0:
+        return _per_guess_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
     # a power of two, as the scheduler's chunks: a new B reuses the compiled program
-    lanes = max(1, min(lanes, 1 << max(B - 1, 0).bit_length()))
+    lanes = max(1, min(lanes, 1 << (B - 1).bit_length()))
     params = jax.tree_util.tree_map(np.asarray, params)
     report = _progress_reporter(progress, B)
     status = np.full(B, RUNNING, np.int32)
     chunks = range(0, B, lanes)
-    parts = []
+    parts = []  # every chunk is dispatched before any is read back, unless progress asks
     for i, start in enumerate(chunks):
         rows = np.arange(start, start + lanes).clip(max=B - 1)  # the last chunk padded
-        sol = _per_guess_jit(cons, solver, opts, jnp.asarray(q0s[rows]), t,
-                             jax.tree_util.tree_map(lambda x, r=rows: x[r], params), atol, rtol)
-        count = min(lanes, B - start)
-        parts.append([np.asarray(a)[:count] for a in sol])
-        status[start:start + count] = parts[-1][1]
-        report(1, i + 1, len(chunks), status)
-    if not parts:
-        return _per_guess_jit(cons, solver, opts, jnp.asarray(q0s), t, params, atol, rtol)
-    return Solution(*(jax.device_put(np.concatenate(f)) for f in zip(*parts, strict=True)))
+        parts.append(_per_guess_jit(cons, solver, opts, jnp.asarray(q0s[rows]), t,
+                                    jax.tree_util.tree_map(lambda x, r=rows: x[r], params),
+                                    atol, rtol))
+        if progress:
+            status[start:start + lanes] = np.asarray(parts[-1].status)[:B - start]
+            report(1, i + 1, len(chunks), status)
+    return Solution(*(jax.device_put(np.concatenate([np.asarray(a) for a in f])[:B])
+                      for f in zip(*parts, strict=True)))
 
 
 def _host_solve(cons, opts, q0s, t, params, atol, rtol, linear_solver, chunk_size,

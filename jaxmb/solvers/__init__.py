@@ -46,14 +46,14 @@ from ._dense import lu_factor as lu_factor
 from ._dense import lu_solve as lu_solve
 from ._dense import rcond as rcond
 from ._lstsq import LeastSquares, MinimumNorm
-from ._ordering import band_order, block_triangular
+from ._ordering import band_order, block_triangular, structural_rank
 from ._pattern import jacobian_pattern, pattern_of_program
 from ._spd import saddle_solve as saddle_solve
 from ._spd import spd_solve as spd_solve
 
 __all__ = ["LINEAR_SOLVERS", "Banded", "BlockTriangular", "DenseLU", "LeastSquares",
            "Linearization", "MinimumNorm", "SmallDense", "StepSolver", "Structure",
-           "dense_linearization",
+           "check_name", "dense_linearization",
            "jacobian_pattern", "lu_apply",
            "lu_factor", "lu_solve", "program", "rcond", "saddle_solve", "select", "spd_solve",
            "structure"]
@@ -85,6 +85,11 @@ class Structure:
     @functools.cached_property
     def blocks(self):
         return block_triangular(self.pattern)
+
+    @functools.cached_property
+    def rank(self) -> int:
+        """The structural rank: no values give C_q a larger one."""
+        return structural_rank(self.pattern)
 
 
 def structure(cons: Constraints, q, t, params) -> Structure:
@@ -157,11 +162,16 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
     :class:`LeastSquares`. ``per_matrix``: LAPACK one matrix per call (for
     sharded CPU runs).
     """
+    check_name(linear_solver)
+    # cached: tracing C for its shape costs a solve_batch call 1-20 ms
+    return _select(cons, *abstract_key((q, t, params)), linear_solver, per_matrix)
+
+
+def check_name(linear_solver: str) -> None:
+    """A ValueError unless ``linear_solver`` is one of :data:`LINEAR_SOLVERS`."""
     if linear_solver not in LINEAR_SOLVERS:
         raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got "
                          f"{linear_solver!r}")
-    # cached: tracing C for its shape costs a solve_batch call 1-20 ms
-    return _select(cons, *abstract_key((q, t, params)), linear_solver, per_matrix)
 
 
 @per_function(_identity)

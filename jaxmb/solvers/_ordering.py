@@ -26,6 +26,16 @@ def _full_rank_structure(P) -> bool:
             and bool(P.any(axis=0).all()) and bool(P.any(axis=1).all()))
 
 
+def structural_rank(pattern) -> int:
+    """The largest number of rows of ``pattern`` that a matching of rows to columns they have
+    entries in can cover: no values give C_q a larger rank."""
+    P = np.asarray(pattern, bool)
+    if not P.size:
+        return 0
+    matched = csgraph.maximum_bipartite_matching(sp.csr_matrix(P), perm_type="column")
+    return int(np.sum(matched >= 0))
+
+
 # --------------------------------------------------------------------------------------------
 # bands
 
