@@ -68,6 +68,7 @@ Examples:
   jaxmb simulate double-pendulum --t-end 10 --steps 500 --animate double_pendulum.gif
   jaxmb simulate heavy-top --t-end 1 --animate top.gif
   jaxmb simulate andrews-squeezer --csv andrews.csv      (to t = 0.03 s, the test set's end)
+  jaxmb simulate bricard --plot bricard.png              (IFToMM A04: 10 s, redundant joints)
   jaxmb simulate pendulum --param L=2 --coords theta_bob --plot long.png
   jaxmb simulate my_mechanism.py:build --t-end 5 --csv my.csv
 """
@@ -83,16 +84,17 @@ def _ready_builders():
         "slider-crank-driven": lambda: models.slider_crank_dynamics(driven=True),
         "heavy-top": models.heavy_top,
         "andrews-squeezer": lambda: models.andrews_squeezer(driven=False),
+        "bricard": models.bricard,
     }
 
 
 READY_NAMES_DYNAMIC = ("pendulum", "double-pendulum", "slider-crank-dynamics",
-                       "slider-crank-driven", "heavy-top", "andrews-squeezer")
+                       "slider-crank-driven", "heavy-top", "andrews-squeezer", "bricard")
 # the ready models with mass built from jaxmb.mechanisms, which --animate can draw
 ANIMATED_NAMES = ("pendulum", "double-pendulum", "slider-crank-dynamics",
-                  "slider-crank-driven", "heavy-top")
+                  "slider-crank-driven", "heavy-top", "bricard")
 # --t-end when not given: the span of the model's reference problem, else DEFAULT_T_END
-_T_END = {"andrews-squeezer": 0.03}
+_T_END = {"andrews-squeezer": 0.03, "bricard": 10.0}
 DEFAULT_T_END = 2.0
 
 
@@ -125,8 +127,8 @@ def add_parser(sub):
     p.add_argument("--t-start", type=float, default=0.0, metavar="T0",
                    help="first time, s (default 0): the initial state is taken there")
     p.add_argument("--t-end", type=float, default=None, metavar="T",
-                   help=f"last time, s (default {DEFAULT_T_END:g}; 0.03 for andrews-squeezer, "
-                        f"the end of its reference solution)")
+                   help=f"last time, s (default {DEFAULT_T_END:g}; 0.03 for andrews-squeezer "
+                        f"and 10 for bricard, the spans of their benchmark problems)")
     p.add_argument("--steps", type=int_at_least(1), default=100, metavar="N",
                    help="number of output steps (default 100; N + 1 samples); the integrator "
                         "chooses its own steps between them")
@@ -236,8 +238,13 @@ def _run(args) -> int:
     print(f"  initial state on the constraints: q moved by {moved_q:.2e}, q_dot by "
           f"{moved_v:.2e} (largest component)")
 
+    # dependent rows of C_q at the start (Bricard's mechanism): the redundant solve
+    extra = int(jaxmb.degrees_of_freedom(dyn.constraints, q_init, times[0], params).redundant)
+    if extra > 0:
+        print(f"  redundant constraints: {extra} dependent row(s) of C_q at the start; "
+              f"simulating with redundant=True (minimum-norm multipliers)")
     res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, rtol=args.rtol,
-                         atol=args.atol, max_steps=args.max_steps)
+                         atol=args.atol, max_steps=args.max_steps, redundant=extra > 0)
     res.q.block_until_ready()
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot, lam = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot, res.lam))

@@ -93,34 +93,35 @@ def _initial_step(f0, y0, t_span, rtol, atol):
     return jnp.minimum(h, jnp.abs(t_span))
 
 
-def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
+def integrate(f, project, output, y0, times, rtol, atol, max_steps, initial_passes,
+              passes):
     """Integrate y' = f(t, y) from ``times[0]`` through the increasing ``times``.
 
-    ``f(t, y) -> (dy, code)`` and ``project(t, y) -> (y, code)``: ``code`` a
-    :class:`DynamicsStatus`, OK (0) when all is well; ``output(t, y)`` gives what is kept at
-    each requested time. ``y0`` is taken as it
-    is (project it first: ``y0, code0``), ``code0`` its projection's code. Returns an
-    :class:`Outcome`.
+    ``f(t, y) -> (dy, code)`` and ``project(t, y, passes) -> (y, code)``: ``code`` a
+    :class:`DynamicsStatus`, OK (0) when all is well; ``passes`` (traced) bounds the
+    projection's work: ``initial_passes`` for ``y0``, which may be far from the constraints,
+    ``passes`` after a step. ``output(t, y)`` gives what is kept at each requested time.
+    Returns an :class:`Outcome`.
+
+    The loop is rotated so that each of f, project and the dense output's projection has one
+    call site in the program (its compile time grows with each): an iteration first projects
+    the state the previous one accepted (the first: ``y0``) and writes the outputs up to it,
+    then tries a step from there, whose first stage is f at that state.
     """
     dtype = y0.dtype
     N = times.shape[0]
     t0, t_end = times[0], times[-1]
     eps = jnp.finfo(dtype).eps
 
-    f0, fcode0 = f(t0, y0)
-    # the loop keeps only the projected states at the requested times (y0 stands in for those
-    # not reached); what output makes of them is computed after it, for all times at once, so
-    # that the loop's carry, which vmap copies at every step, stays small
-    states = jnp.broadcast_to(y0, (N,) + y0.shape)
-    start_ok = (code0 == 0) & (fcode0 == 0) & jnp.all(jnp.isfinite(f0)) & \
-        jnp.all(jnp.isfinite(y0))
-    h0 = jax.lax.stop_gradient(_initial_step(f0, y0, t_end - t0, rtol, atol))
-
     class Carry(NamedTuple):
-        t: Any
+        t: Any  # the last projected state
         y: Any
-        f: Any
-        h: Any
+        K: Any  # the stages of the step from (t, y) that gave the candidate
+        h: Any  # the next step to try
+        h_used: Any  # the step that gave the candidate
+        candidate: Any  # a state that passed the error test, not yet projected
+        pending: Any  # whether there is one (the first: y0)
+        first: Any
         i: Any  # index of the next output
         states: Any
         code: Any
@@ -129,7 +130,8 @@ def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
         rejected: Any
 
     # the tableau as one 7 x 7 matrix whose last row is the fifth-order weights (the seventh
-    # stage is f at the new point): the stages run as a loop, so f compiles once, not seven times
+    # stage is f at the new point); stage 0 is f at the state itself. The stages run as a loop,
+    # so f compiles once
     tableau = np.zeros((7, 7))
     for row, coeffs in enumerate(_A):
         tableau[row, :len(coeffs)] = coeffs
@@ -138,17 +140,25 @@ def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
     nodes = jnp.asarray(np.append(_C, 1.0), dtype)
     error_weights = jnp.asarray(_E, dtype)
 
-    def stages(t, y, f_start, h):
-        K = jnp.zeros((7,) + y.shape, dtype).at[0].set(f_start)
-
+    def stages(t, y, h, first):
+        """The seven stages from (t, y), and the codes f gave at stage 0 (the state itself)
+        and at the others (the step); the first step's size comes from stage 0."""
         def stage(s, carry):
-            K, code = carry
+            K, h, c0, code = carry
             k, c = f(t + nodes[s] * h, y + h * _combine(tableau[s], K))
-            return K.at[s].set(k), jnp.maximum(code, c)
+            at_state = s == 0
+            h = jnp.where(at_state & first, jax.lax.stop_gradient(
+                _initial_step(k, y, t_end - t, rtol, atol)), h)
+            h = jnp.where(at_state, jnp.minimum(h, t_end - t), h)  # land on the last time
+            c0 = jnp.where(at_state, jnp.where(jnp.all(jnp.isfinite(k)), c,
+                                               _or_nonfinite(c)), c0)
+            return K.at[s].set(k), h, c0, jnp.where(at_state, code, jnp.maximum(code, c))
 
-        K, codes = jax.lax.fori_loop(1, 7, stage, (K, jnp.zeros((), jnp.int32)))
+        zero = jnp.zeros((), jnp.int32)
+        K, h, c0, codes = jax.lax.fori_loop(0, 7, stage, (jnp.zeros((7,) + y.shape, dtype), h,
+                                                          zero, zero))
         y_new = y + h * _combine(tableau[6], K)
-        return K, y_new, h * _combine(error_weights, K), codes
+        return K, h, y_new, h * _combine(error_weights, K), codes, c0
 
     interpolant = jnp.asarray(_P, dtype)
 
@@ -156,61 +166,71 @@ def integrate(f, project, output, y0, code0, times, rtol, atol, max_steps):
         powers = jnp.stack([s, s ** 2, s ** 3, s ** 4])
         return y + h * _combine(jnp.sum(interpolant * powers, axis=1), K)
 
-    def write_outputs(c: Carry, t_new, K):
-        """Every requested time in (t, t_new] from the dense output, projected."""
+    def write_outputs(c: Carry, t_new, n_passes, landed):
+        """Every requested time in (t, t_new] (the first: times[0], at y0 itself) from the
+        dense output, projected, where the new state ``landed`` (a while loop, not a
+        lax.cond: that costs more)."""
         def cond(s):
             i, _ = s
-            return (i < N) & (times[jnp.minimum(i, N - 1)] <= t_new)
+            return landed & (i < N) & (times[jnp.minimum(i, N - 1)] <= t_new)
 
         def body(s):
             i, states = s
             tau = times[i]
-            y_tau, _ = project(tau, dense(c.y, c.h, K, (tau - c.t) / c.h))
+            frac = jnp.where(c.first, 0.0, (tau - c.t) / jnp.where(c.first, 1.0, c.h_used))
+            y_tau, _ = project(tau, dense(c.y, c.h_used, c.K, frac), n_passes)
             return i + 1, states.at[i].set(y_tau)
 
         return jax.lax.while_loop(cond, body, (c.i, c.states))
 
     def step(c: Carry):
-        h = jnp.minimum(c.h, t_end - c.t)  # land on the last time
-        c = c._replace(h=h)
-        K, y_new, err, codes = stages(c.t, c.y, c.f, h)
-        norm = jax.lax.stop_gradient(_error_norm(err, c.y, y_new, rtol, atol))
+        # the candidate onto the constraints, and the outputs up to it
+        t_new = c.t + c.h_used
+        # (unconditional: a lax.cond costs more than the projections of rejected steps)
+        n_passes = jnp.where(c.first, initial_passes, passes)
+        y_proj, pcode = project(t_new, c.candidate, n_passes)
+        pcode = jnp.where(jnp.all(jnp.isfinite(y_proj)), pcode, DynamicsStatus.NONFINITE)
+        landed = c.pending & (pcode == 0)
+        i, states = write_outputs(c, t_new, n_passes, landed)
+        t = jnp.where(landed, t_new, c.t)
+        y = jnp.where(landed, y_proj, c.y)
+        code = jnp.where(c.pending & ~landed, _or_nonfinite(pcode), RUNNING)
+        code = jnp.where((code == RUNNING) & (c.steps >= max_steps) & (i < N),
+                         DynamicsStatus.MAX_STEPS, code)
+        code = jnp.where(i >= N, _OK, code)
+
+        # a step from there
+        K, h, y_new, err, codes, c0 = stages(t, y, c.h, c.first)
+        norm = jax.lax.stop_gradient(_error_norm(err, y, y_new, rtol, atol))
         fine = (codes == 0) & jnp.isfinite(norm)
         accept = fine & (norm <= 1.0)
-        t_new = c.t + h
-        y_proj, pcode = project(t_new, y_new)
-        f_new, fcode = f(t_new, y_proj)
-        landed_ok = (pcode == 0) & (fcode == 0) & jnp.all(jnp.isfinite(f_new))
-        i, states = jax.lax.cond(accept & landed_ok, lambda: write_outputs(c, t_new, K),
-                                 lambda: (c.i, c.states))
         factor = jnp.where(fine, jnp.clip(_SAFETY * jnp.where(norm > 0, norm, 1e-10) ** -0.2,
                                           _MIN_FACTOR, _MAX_FACTOR), _MIN_FACTOR)
         factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
         h_next = jax.lax.stop_gradient(h * factor)
-        took = accept & landed_ok
-        # what stopped the run: a state that f or project refused (NONFINITE where they gave
-        # no code), a step below the resolution of t (the code of the stages that failed on
-        # the way down, if any), or max_steps
+        # what stops the run: a state that f or project refused (NONFINITE where they gave
+        # no code; a refused start reaches no time), a step below the resolution of t (the
+        # code of the stages that failed on the way down, if any), or max_steps
+        running = code == RUNNING
+        refused = running & (c0 != _OK)
+        code = jnp.where(refused, c0, code)
+        i = jnp.where(refused & c.first, 0, i)
+        tried = running & ~refused
         failure = jnp.where(fine, c.failure, jnp.maximum(codes, c.failure))
-        code = jnp.where(accept & ~landed_ok,
-                         _or_nonfinite(jnp.maximum(pcode, fcode)), RUNNING)
         underflow = jnp.where(failure > _OK, failure, DynamicsStatus.STEP_SIZE_UNDERFLOW)
-        code = jnp.where((code == RUNNING) & (h_next <= 10 * eps * jnp.abs(t_new)), underflow,
-                         code)
-        steps = c.steps + 1
-        code = jnp.where((code == RUNNING) & (steps >= max_steps) & (i < N),
-                         DynamicsStatus.MAX_STEPS, code)
-        code = jnp.where(i >= N, _OK, code)
-        return Carry(jnp.where(took, t_new, c.t),
-                     jnp.where(took, y_proj, c.y), jnp.where(took, f_new, c.f), h_next, i, states,
-                     code, failure, steps, c.rejected + (~accept).astype(jnp.int32))
+        code = jnp.where(tried & (h_next <= 10 * eps * jnp.abs(t + h)), underflow, code)
+        return Carry(t, y, K, h_next, h, y_new, (code == RUNNING) & accept,
+                     jnp.zeros((), bool), i, states, code.astype(jnp.int32), failure,
+                     c.steps + tried.astype(jnp.int32),
+                     c.rejected + (tried & ~accept).astype(jnp.int32))
 
-    init = Carry(t0, y0, f0, h0, jnp.ones((), jnp.int32), states,
-                 jnp.where(start_ok, jnp.where(N > 1, RUNNING, _OK),
-                           _or_nonfinite(jnp.maximum(code0, fcode0))).astype(jnp.int32),
-                 jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    zero = jnp.zeros((), jnp.int32)
+    init = Carry(t0, y0, jnp.zeros((7,) + y0.shape, dtype), jnp.zeros((), dtype),
+                 jnp.zeros((), dtype), y0, jnp.ones((), bool), jnp.ones((), bool), zero,
+                 jnp.broadcast_to(y0, (N,) + y0.shape), jnp.asarray(RUNNING, jnp.int32), zero,
+                 zero, zero)
     out = jax.lax.while_loop(lambda c: c.code == RUNNING, step, init)
-    reached = jnp.arange(N) < jnp.where(start_ok, out.i, 0)
+    reached = jnp.arange(N) < out.i
     return Outcome(jax.vmap(output)(times, out.states), reached, out.code, out.steps,
                    out.rejected)
 

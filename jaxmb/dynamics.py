@@ -46,6 +46,7 @@ from .constraints import as_constraints, degrees_of_freedom
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
+from .solvers._base import reciprocal
 
 __all__ = ["Accelerations", "Dynamics", "DynamicsStatus", "InitialState", "Reactions",
            "Simulation", "consistent_initial_state", "forward_accelerations",
@@ -245,10 +246,16 @@ def _min_norm(A, b):
     return x, jnp.max(jnp.abs(A @ x - b)) <= 1e3 * A.shape[0] * eps * scale
 
 
-def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool):
+def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool = True):
     """(q_ddot, lam, status) at one state: the saddle-point system solved by
-    :func:`jaxmb.solvers.saddle_solve` (``redundant``: by the pseudo-inverse, the minimum-norm
-    lam)."""
+    :func:`jaxmb.solvers.saddle_solve`, or (``redundant``) by augmented Lagrangian iterations
+    (:func:`jaxmb.solvers.augmented_lagrangian_solve`: the accelerations, and the minimum-norm
+    lam, as smooth functions of the state, with no rank decision). ``classify``: a redundant
+    solve's status tells REDUNDANT (C_q rank deficient, by its singular values) from OK, and
+    SINGULAR where C_q q_ddot = gamma is not met (gamma outside the range of C_q: a singular
+    configuration); without it (an integration's stages, off the constraints by the step's
+    error, where the redundant rows need not agree) it says REDUNDANT unless the augmented
+    mass matrix is singular."""
     cons = dyn.constraints
     n = q.shape[0]
     M = dyn.M(q, params)
@@ -259,23 +266,41 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool):
     m = J.shape[0]
     finite = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(J)) & \
         jnp.all(jnp.isfinite(Q)) & jnp.all(jnp.isfinite(gamma))
+    # a non-finite lane solves with the identity and zeros: its status says NONFINITE
+    M = jnp.where(finite, M, jnp.eye(n, dtype=q.dtype))
+    J, Q, gamma = (jnp.where(finite, a, 0.0) for a in (J, Q, gamma))
     if redundant:
-        K = jnp.block([[M, J.T], [J, jnp.zeros((m, m), q.dtype)]])
-        K = jnp.where(finite, K, jnp.eye(n + m, dtype=q.dtype))
-        x, holds = _min_norm(K, jnp.where(finite, jnp.concatenate([Q, gamma]), 0.0))
-        rank = jnp.linalg.matrix_rank(J) if m else 0
-        status = jnp.where(holds, jnp.where(rank < m, DynamicsStatus.REDUNDANT,
-                                            DynamicsStatus.OK), DynamicsStatus.SINGULAR)
-        q_ddot, lam = x[:n], x[n:]
+        q_ddot, lam, singular, violation = solvers.augmented_lagrangian_solve(M, J, Q, gamma)
+        status = jnp.where(singular, DynamicsStatus.SINGULAR, DynamicsStatus.REDUNDANT)
+        if classify and m:
+            scale = jnp.max(jnp.abs(J)) * jnp.max(jnp.abs(q_ddot)) + jnp.max(jnp.abs(gamma))
+            status = jnp.where(violation <= _CONSISTENT * scale,
+                               jnp.where(_rank_deficient(J), status, DynamicsStatus.OK),
+                               DynamicsStatus.SINGULAR)
     else:
-        # a non-finite lane solves with the identity and zeros: its status says NONFINITE
-        q_ddot, lam, singular = solvers.saddle_solve(
-            jnp.where(finite, M, jnp.eye(n, dtype=q.dtype)), jnp.where(finite, J, 0.0),
-            jnp.where(finite, Q, 0.0), jnp.where(finite, gamma, 0.0))
+        q_ddot, lam, singular = solvers.saddle_solve(M, J, Q, gamma)
         status = jnp.where(singular, DynamicsStatus.SINGULAR, DynamicsStatus.OK)
     status = jnp.where(finite & jnp.all(jnp.isfinite(q_ddot)) & jnp.all(jnp.isfinite(lam)),
                        status, DynamicsStatus.NONFINITE)
     return q_ddot, lam, status.astype(jnp.int32)
+
+
+# a redundant solve is consistent where max|C_q q_ddot - gamma| <= this times
+# (max|C_q| max|q_ddot| + max|gamma|): far above what the iterations leave, far below what
+# a singular configuration with gamma outside the range of C_q does
+_CONSISTENT = 1e-6
+
+
+def _rank_deficient(J):
+    """Whether J (m, n) has fewer than m independent rows: its m-th singular value, after the
+    rows are scaled to unit max-norm, is at most sqrt(eps) times the largest (rows dependent
+    to rounding, or to what a projected state leaves, count as dependent)."""
+    m, n = J.shape
+    if m > n:
+        return jnp.ones((), bool)
+    Js = J * reciprocal(jnp.max(jnp.abs(J), axis=1))[:, None]
+    s = jnp.linalg.svd(jax.lax.stop_gradient(Js), compute_uv=False)
+    return ~(s[m - 1] > jnp.sqrt(jnp.finfo(J.dtype).eps) * s[0])
 
 
 def _is_redundant(dyn, q, t, params, redundant) -> bool:
@@ -336,7 +361,7 @@ def forward_accelerations(dyn: Dynamics, q, q_dot, t=0.0, params=None) -> Accele
 @kernel(static_argnames=("dyn",))
 def _forward_jit(dyn, q, q_dot, t, params):
     q_ddot, lam, status = _saddle(dyn, q, q_dot, t, params, redundant=False)
-    # a singular system: try the minimum-norm solution (redundant constraints)
+    # a singular system: try the redundant solve (dependent rows of C_q)
     redo = status == DynamicsStatus.SINGULAR
     q_ddot2, lam2, status2 = jax.lax.cond(
         redo, lambda: _saddle(dyn, q, q_dot, t, params, redundant=True),
@@ -430,12 +455,13 @@ def _consistent_velocity_jit(cons, q0, q, converged, q_dot0, t, params):
 
 def _min_norm_correction(J, r, redundant):
     """dq of least norm with J dq = r (J (m, n), m <= n, full row rank unless redundant):
-    J^T (J J^T)^-1 r by Cholesky factorisation, or the pseudo-inverse."""
-    if redundant or J.shape[0] > J.shape[1]:
-        return jnp.linalg.pinv(J) @ r
-    # products written out: a batched matmul of tiny matrices costs more than its arithmetic
-    mu, _ = solvers.spd_solve(jnp.sum(J[:, None, :] * J[None, :, :], axis=-1), r)
-    return jnp.sum(J * mu[:, None], axis=0)
+    J^T (J J^T)^-1 r by Cholesky factorisation, or (redundant) two passes of the damped
+    minimum-norm step (:func:`jaxmb.solvers.damped_minimum_norm`; the second takes the first's
+    residual, so the damping costs nothing in the directions it does not leave out)."""
+    if not (redundant or J.shape[0] > J.shape[1]):
+        return solvers.damped_minimum_norm(J, r, damped=False)[0]
+    dq = solvers.damped_minimum_norm(J, r)[0]
+    return dq + solvers.damped_minimum_norm(J, r - jnp.sum(J * dq[None, :], axis=1))[0]
 
 
 def _velocity_projection(cons, q, q_dot, t, params, redundant=False):
@@ -520,10 +546,10 @@ _INITIAL_PASSES = 20
 def _project_positions(cons, q, t, params, passes, redundant):
     """q moved onto C(q, t) = 0 by at most ``passes`` Newton steps of least norm: the kernel's
     Newton passes (:func:`jaxmb.newton._kernel.run_lanes`) with minimum-norm steps through the
-    normal equations, or the SVD for redundant constraints; q is returned as far as they got
+    normal equations (damped for redundant constraints); q is returned as far as they got
     (the caller checks C there). Its derivative is that of the projection onto the
     constraints, taken at the result (:func:`_projected`)."""
-    solver = solvers.select(cons, q, t, params, "lstsq" if redundant else "normal")
+    solver = solvers.select(cons, q, t, params, "normal", redundant=redundant)
     # without the buffering device: it does not pay for a few passes of one lane, and it
     # made a simulation's program slower to compile (docs/performance.md#speed-devices)
     opts = Options(max_iter=passes, method="newton", buffered=False)
@@ -564,11 +590,11 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
 
     def f(t, y):
         q, q_dot = split(y)
-        q_ddot, _, status = _saddle(dyn, q, q_dot, t, params, redundant)
+        q_ddot, _, status = _saddle(dyn, q, q_dot, t, params, redundant, classify=False)
         bad = (status != DynamicsStatus.OK) & (status != DynamicsStatus.REDUNDANT)
         return jnp.concatenate([q_dot, q_ddot]), jnp.where(bad, status, 0)
 
-    def project(t, y, passes=_PROJECTION_PASSES):
+    def project(t, y, passes):
         q, q_dot = split(y)
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
@@ -593,8 +619,8 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
     # the initial state may be far from the constraints: more Newton passes for it
-    y0, code0 = project(times[0], jnp.concatenate([q0, q_dot0]), _INITIAL_PASSES)
-    out = integrate(f, project, output, y0, code0, times, rtol, atol, max_steps)
+    out = integrate(f, project, output, jnp.concatenate([q0, q_dot0]), times, rtol, atol,
+                    max_steps, _INITIAL_PASSES, _PROJECTION_PASSES)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
     failure = out.status
     reached = out.reached

@@ -52,8 +52,10 @@ def test_saddle_statuses_redundant_singular_nonfinite():
     want = jaxmb.forward_accelerations(base, m.q0, m.q_dot0, 0.0, m.params)
     assert int(status) == DynamicsStatus.REDUNDANT
     np.testing.assert_allclose(np.asarray(a), np.asarray(want[0]), atol=1e-12)
+    # the minimum-norm split between the two copies (augmented Lagrangian multipliers carry
+    # the penalty times rounding: 1e-10 of the weight m g)
     np.testing.assert_allclose(np.asarray(lam), np.concatenate([want[1], want[1]]) / 2,
-                               atol=1e-12)  # the minimum-norm split between the two copies
+                               atol=1e-10 * m.params["g"])
     massless = jaxmb.Dynamics(m.constraints, lambda q, p: jnp.zeros((3, 3)), base.forces)
     singular = jaxmb.forward_accelerations(massless, m.q0, m.q_dot0, 0.0, m.params)
     assert int(singular.status) == DynamicsStatus.SINGULAR and not bool(singular.ok)
@@ -89,6 +91,78 @@ def test_redundant_by_default_from_the_structure_and_told_where_only_values_show
     assert int(traced.status[0]) == DynamicsStatus.SINGULAR and not traced.ok.any()
     told = jaxmb.simulate(hidden, m.q0, m.q_dot0, times, m.params, redundant=True)
     np.testing.assert_allclose(np.asarray(told.q), np.asarray(eager.q), atol=1e-12)
+
+
+def _three_crank_parallelogram():
+    """Three unit cranks pinned to the ground at x = 0, 1, 2 and to one coupler of length 2:
+    one degree of freedom (the coupler translates), one dependent row of C_q at every
+    configuration that its structure does not show."""
+    mech = Mechanism("planar", name="three_cranks", gravity=(0.0, -9.81))
+    theta0 = 0.3
+    cranks = []
+    for k in range(3):
+        crank = mech.add_body(f"crank{k}", x=k + 0.5 * np.cos(theta0), y=0.5 * np.sin(theta0),
+                              theta=theta0, mass=1.0, inertia=1.0 / 12)
+        cranks.append(crank)
+    coupler = mech.add_body("coupler", x=1 + np.cos(theta0), y=np.sin(theta0), mass=2.0,
+                            inertia=2.0 * 4 / 12)
+    for k, crank in enumerate(cranks):
+        mech.add(planar.revolute(mech.ground, crank, (float(k), 0.0), (-0.5, 0.0)),
+                 planar.revolute(crank, coupler, (0.5, 0.0), (k - 1.0, 0.0)))
+    return mech, theta0
+
+
+def test_redundant_constraints_run_smoothly_against_the_one_dof_equation():
+    """The three-crank parallelogram released at rest: its crank angle obeys
+    I theta'' = -g (3 m L / 2 + m_c L) cos(theta), I = 3 m L^2 / 3 + m_c L^2 (Lagrange's
+    equation of the one degree of freedom), integrated by scipy; the redundant solve must
+    follow it with smooth accelerations (few rejected steps), conserve energy and keep the
+    constraints."""
+    from scipy.integrate import solve_ivp
+
+    mech, theta0 = _three_crank_parallelogram()
+    dyn = mech.dynamics()
+    q0 = mech.initial_guess()
+    dof = jaxmb.degrees_of_freedom(mech.constraints, q0, 0.0)
+    assert (int(dof.dof), int(dof.rank), int(dof.redundant)) == (1, 11, 1)
+    times = np.linspace(0.0, 10.0, 21)  # about seven swings
+    with pytest.raises(ValueError, match="1 dependent row.*pass redundant=True"):
+        jaxmb.simulate(dyn, q0, np.zeros(12), times)
+    sim = jaxmb.simulate(dyn, q0, np.zeros(12), times, redundant=True)
+    assert (np.asarray(sim.status) == DynamicsStatus.REDUNDANT).all()
+    assert int(sim.rejected) <= 0.25 * int(sim.steps)
+    inertia, weight = 3.0 / 3 + 2.0, 9.81 * (3 * 0.5 + 2.0)
+    ref = solve_ivp(lambda t, y: [y[1], -weight / inertia * np.cos(y[0])], (0.0, 10.0),
+                    [theta0, 0.0], t_eval=times, rtol=1e-12, atol=1e-12)
+    for k in range(3):  # every crank at the angle of the one-dof solution
+        np.testing.assert_allclose(np.asarray(sim.q[:, 3 * k + 2]), ref.y[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sim.q_dot[:, 2]), ref.y[1], atol=1e-5)
+    T, V = jax.vmap(lambda q, v: mech.energy(q, v))(sim.q, sim.q_dot)
+    E = np.asarray(T + V)
+    assert np.max(np.abs(E - E[0])) <= 1e-7 * np.max(np.asarray(T))
+    assert float(np.max(np.asarray(sim.drift))) <= 1e-13
+    # the multipliers balance the motion: M q_ddot + C_q^T lam = Q at every output
+    k = 10
+    J = np.asarray(mech.constraints.C_q(sim.q[k], times[k]))
+    residual = (np.asarray(dyn.M(sim.q[k])) @ np.asarray(sim.q_ddot[k]) + J.T @ np.asarray(
+        sim.lam[k]) - np.asarray(dyn.Q(sim.q[k], sim.q_dot[k], times[k])))
+    assert np.max(np.abs(residual)) <= 1e-8 * weight
+
+
+def test_bricard_model_is_the_benchmark_geometry():
+    """IFToMM A04: the joints at the specified points, one degree of freedom that Grübler's
+    count misses, one dependent row, rods of the given mass and inertia."""
+    m = models.bricard(length=2.0)
+    L = 2.0
+    assert np.max(np.abs(np.asarray(m.constraints(m.q0, 0.0, m.params)))) <= 1e-15
+    dof = jaxmb.degrees_of_freedom(m.constraints, m.q0, 0.0, m.params)
+    assert (int(dof.dof), int(dof.rank), int(dof.redundant)) == (1, 34, 1)
+    rod3 = m.q0[14:21]
+    np.testing.assert_allclose(np.asarray(spatial.point(rod3, (0.0, 0.0, L / 2))), [L, -L, L])
+    M = np.asarray(m.dynamics.M(m.q0, m.params))
+    np.testing.assert_allclose(np.diag(M)[:3], 1.0)
+    # rod1 lies along x: its inertia about y is m (L^2 + a^2) / 12, 4 G^T J' G at p = [1, 0, 0, 0]
+    np.testing.assert_allclose(M[5, 5], 4 * (L * L + 0.01) / 12, rtol=1e-14)
 
 
 def test_forward_and_inverse_dynamics_under_jit_vmap_and_grad():

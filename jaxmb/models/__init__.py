@@ -21,6 +21,7 @@ from ._dynamic import heavy_top as heavy_top
 from ._dynamic import heavy_top_precession as heavy_top_precession
 from ._dynamic import pendulum as pendulum
 from ._dynamic import slider_crank_dynamics as slider_crank_dynamics
+from ._iftomm import bricard as bricard
 from ._model import Model as Model
 from ._planar import closed_chain as closed_chain
 from ._planar import four_bar as four_bar
@@ -35,6 +36,7 @@ __all__ = [
     "Model",
     "andrews_squeezer",
     "andrews_squeezer_reference",
+    "bricard",
     "closed_chain",
     "double_pendulum",
     "four_bar",

@@ -17,7 +17,9 @@ it.
 | `DenseLU` | everything else | "lu" |
 
 Beside them, for the dynamics: :func:`spd_solve` (symmetric positive definite systems, as
-C_q C_q^T) and :func:`saddle_solve` ([M C_q^T; C_q 0]), unrolled Cholesky factorisations.
+C_q C_q^T) and :func:`saddle_solve` ([M C_q^T; C_q 0]), unrolled Cholesky factorisations;
+for redundant constraints, :func:`augmented_lagrangian_solve` (the saddle system) and
+:func:`damped_minimum_norm` (the projections), which need no rank decision.
 
 To add a solver: write a :class:`StepSolver` subclass (``linearize`` and ``solve``) and add
 one line to :func:`select`'s list of candidates.
@@ -46,14 +48,17 @@ from ._dense import lu_factor as lu_factor
 from ._dense import lu_solve as lu_solve
 from ._dense import rcond as rcond
 from ._lstsq import LeastSquares, MinimumNorm
+from ._lstsq import damped_minimum_norm as damped_minimum_norm
 from ._ordering import band_order, block_triangular, structural_rank
 from ._pattern import jacobian_pattern, pattern_of_program
+from ._spd import augmented_lagrangian_solve as augmented_lagrangian_solve
 from ._spd import saddle_solve as saddle_solve
 from ._spd import spd_solve as spd_solve
 
 __all__ = ["LINEAR_SOLVERS", "Banded", "BlockTriangular", "DenseLU", "LeastSquares",
            "Linearization", "MinimumNorm", "SmallDense", "StepSolver", "Structure",
-           "check_name", "dense_linearization",
+           "augmented_lagrangian_solve", "check_name", "damped_minimum_norm",
+           "dense_linearization",
            "jacobian_pattern", "lu_apply",
            "lu_factor", "lu_solve", "program", "rcond", "saddle_solve", "select", "spd_solve",
            "structure"]
@@ -150,7 +155,7 @@ _SQUARE = (("band", _banded), ("btf", _blocks), ("gauss", _small))
 
 
 def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
-           per_matrix: bool = False) -> StepSolver:
+           per_matrix: bool = False, redundant: bool = False) -> StepSolver:
     """The step solver for C(q, t, params) = 0: the one function that decides.
 
     ``q``, ``t`` and ``params`` give shapes and dtypes only (they may be tracers).
@@ -160,11 +165,13 @@ def select(cons: Constraints, q, t, params, linear_solver: str = "auto", *,
     solver asked for where the structure does not allow it (no band, a block above 8, "gauss"
     for n > 4) gives :class:`DenseLU`; "normal" (:class:`MinimumNorm`) for m > n gives
     :class:`LeastSquares`. ``per_matrix``: LAPACK one matrix per call (for
-    sharded CPU runs).
+    sharded CPU runs). ``redundant`` with "normal": damped minimum-norm steps
+    (:class:`MinimumNorm` with ``damped=True``) for any m and n.
     """
     check_name(linear_solver)
     # cached: tracing C for its shape costs a solve_batch call 1-20 ms
-    return _select(cons, *abstract_key((q, t, params)), linear_solver, per_matrix)
+    return _select(cons, *abstract_key((q, t, params)), linear_solver, per_matrix,
+                   redundant and linear_solver == "normal")
 
 
 def check_name(linear_solver: str) -> None:
@@ -175,10 +182,12 @@ def check_name(linear_solver: str) -> None:
 
 
 @per_function(_identity)
-def _select(cons, tree, avals, linear_solver, per_matrix):
+def _select(cons, tree, avals, linear_solver, per_matrix, damped):
     n = avals[0][0][-1]
     m = _program(cons, tree, avals).out_avals[0].shape[0]
     mode = cons._jacobian_mode(m, n)
+    if damped:
+        return MinimumNorm(m, n, mode, damped=True)
     if linear_solver == "normal" and m <= n:
         return MinimumNorm(m, n, mode)
     if m != n or linear_solver in ("lstsq", "normal"):

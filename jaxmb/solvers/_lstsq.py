@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from ._dense import DenseSolver
 from ._spd import UNROLL_MAX, spd_solve
 
-__all__ = ["LeastSquares", "MinimumNorm"]
+__all__ = ["LeastSquares", "MinimumNorm", "damped_minimum_norm"]
 
 
 def _pinv_solve(J, usv, b, tol):
@@ -62,15 +62,31 @@ class LeastSquares(DenseSolver):
         return jax.vmap(_pinv_solve)(J, usv, rhs, tol)
 
 
-def _normal_step(J, b, finite):
-    """x = J^T (J J^T)^-1 b for one lane's (m, n) J of independent rows (m <= n), and whether
-    J J^T is singular (dependent rows; then x = 0)."""
-    J = jnp.where(finite, J, 0.0)
+def damped_minimum_norm(J, b, damped=True):
+    """(x, singular): x = J^T (J J^T + delta D)^-1 b for one lane's (m, n) J, D the diagonal of
+    J J^T and delta = sqrt(eps) (``damped``; else delta = 0, for independent rows, m <= n).
+
+    Damped, this is the minimum-norm solution of J x = b up to a relative delta in the
+    directions of J's singular values sigma with sigma^2 far above delta |J|^2, and leaves
+    out smoothly those far below it: dependent rows (redundant constraints), which rounding or
+    a state off the constraints gives tiny nonzero singular values, cost no rank decision.
+    Newton passes with it converge by a factor of about delta / sigma^2 each. ``singular``:
+    J J^T + delta D is not positive definite (a zero row; undamped, dependent rows); then
+    x = 0."""
     # products written out: under vmap a product of tiny matrices becomes a batched matmul
     # that costs more than its arithmetic
-    mu, singular = spd_solve(jnp.sum(J[:, None, :] * J[None, :, :], axis=-1), b)
+    A = jnp.sum(J[:, None, :] * J[None, :, :], axis=-1)
+    if damped:
+        delta = jnp.sqrt(jnp.finfo(J.dtype).eps)
+        A = A + jnp.diag(delta * jnp.diagonal(A))
+    mu, singular = spd_solve(A, b)
     x = jnp.sum(J * mu[:, None], axis=0)
     return jnp.where(singular, jnp.zeros_like(x), x), singular
+
+
+def _normal_step(J, b, finite, damped):
+    J = jnp.where(finite, J, 0.0)
+    return damped_minimum_norm(J, b, damped)
 
 
 @dataclasses.dataclass(frozen=True, repr=False)
@@ -79,12 +95,15 @@ class MinimumNorm(DenseSolver):
     m <= n equations with independent rows, x = C_q^T (C_q C_q^T)^-1 b, with C_q C_q^T
     factored by Cholesky. Cheaper than the SVD of :class:`LeastSquares` for the small systems
     of a mechanism (the projections of a simulation take it), but dependent rows (redundant
-    constraints) make it singular where the SVD drops them."""
+    constraints) make it singular where the SVD drops them. ``damped=True``
+    (:func:`damped_minimum_norm`) takes dependent rows and m > n too: the projections of a
+    simulation with redundant constraints take it."""
 
     name = "normal"
     m: int
     n: int
     mode: str = "fwd"
+    damped: bool = False
 
     @property
     def calls_lapack(self):
@@ -95,4 +114,5 @@ class MinimumNorm(DenseSolver):
         if 0 in J.shape[1:]:
             return (jnp.zeros(J.shape[:1] + J.shape[2:], rhs.dtype),
                     jnp.zeros(J.shape[:1], bool))
-        return jax.vmap(_normal_step)(J, rhs, lin.finite)
+        return jax.vmap(lambda J_, b, f: _normal_step(J_, b, f, self.damped))(
+            J, rhs, lin.finite)

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 from ._base import pivot_is_small
 from ._dense import lu_solve
 
-__all__ = ["SADDLE_MAX", "UNROLL_MAX", "saddle_solve", "spd_solve"]
+__all__ = ["AL_ITERATIONS", "SADDLE_MAX", "UNROLL_MAX", "augmented_lagrangian_solve",
+           "saddle_solve", "spd_solve"]
 
 UNROLL_MAX = 6  # spd_solve unrolled up to here, LU above: compile time grows as k^3
 SADDLE_MAX = 12  # n + m of the unrolled saddle: above, compile time outgrows the gain
@@ -144,3 +145,67 @@ def saddle_solve(M, J, f, g):
         pivot_is_small(jnp.maximum(small_s, 0.0), m)
     zero = jnp.zeros((), M.dtype)
     return jnp.where(singular, zero, x), jnp.where(singular, zero, lam), singular
+
+
+AL_ITERATIONS = 10  # multiplier updates of augmented_lagrangian_solve (a fixed count: smooth)
+
+
+def _al_penalty(dtype):
+    """The penalty of :func:`augmented_lagrangian_solve` relative to the size of M over that of
+    C_q^T C_q: eps^(-1/4) (8e3 in float64, 54 in float32), where each multiplier update gains
+    about a factor of its size times the spread of the constraint directions' stiffness, and
+    rounding (about the penalty times eps) stays far below the result's tolerance."""
+    return float(jnp.finfo(dtype).eps) ** -0.25
+
+
+def augmented_lagrangian_solve(M, J, f, g, iterations: int = AL_ITERATIONS):
+    """(x, lam, singular, residual) with M x + J^T lam = f and J x = g where J may have
+    dependent rows (redundant constraints) or be near a singular configuration, for one lane's
+    (n, n) M (positive semidefinite) and (m, n) J.
+
+    Augmented Lagrangian iterations (Bayo, Garcia de Jalon and Serna 1988): with the penalty
+    ``alpha`` (:func:`_al_penalty` times trace(M) / |J|_F^2) and ``M_a = M + alpha J^T J``
+    factored once by Cholesky, ``M_a x_k = f + alpha J^T g - J^T lam_k`` and
+    ``lam_{k+1} = lam_k + alpha (J x_k - g)``. A fixed number of updates makes x and lam
+    smooth functions of M, J, f, g, with no rank decision: constraint directions whose
+    stiffness ``alpha sigma^2`` is far above M converge (x to the exact accelerations, lam to
+    the minimum-norm multipliers), while directions of J's near-zero singular values, which
+    rounding or a step off the constraints leaves in a redundant C_q, are not forced. ``singular``:
+    M_a is not positive definite (M singular on the tangent space); then x = lam = 0.
+    ``residual``: max|J x - g| at the end, for the caller's consistency test.
+    """
+    n, m = M.shape[0], J.shape[0]
+    if not m:
+        x, singular = spd_solve(M, f)
+        return x, jnp.zeros((0,), M.dtype), singular, jnp.zeros((), M.dtype)
+    tiny = jnp.finfo(M.dtype).tiny
+    JtJ = jnp.sum(J[:, :, None] * J[:, None, :], axis=0)
+    alpha = _al_penalty(M.dtype) * jnp.abs(jnp.trace(M)) / jnp.maximum(jnp.sum(J * J), tiny)
+    alpha = jnp.where(alpha > 0, alpha, 1.0)
+    Ma = M + alpha * JtJ
+    diag = jnp.diagonal(Ma)
+    positive = jnp.all(diag > 0)
+    scale = jax.lax.rsqrt(jnp.where(diag > 0, diag, 1.0))
+    L = jnp.linalg.cholesky(Ma * scale[:, None] * scale[None, :])
+    pivots = jnp.diagonal(L)
+    singular = ~positive | pivot_is_small(jnp.min(jnp.where(jnp.isfinite(pivots),
+                                                            pivots, 0.0)) ** 2, n)
+    L = jnp.where(singular, jnp.eye(n, dtype=M.dtype), L)
+
+    def solve(b):
+        return jax.scipy.linalg.cho_solve((L, True), b * scale) * scale
+
+    fa = f + alpha * jnp.sum(J * g[:, None], axis=0)
+
+    def update(_, carry):
+        x, lam = carry
+        lam = lam + alpha * (jnp.sum(J * x[None, :], axis=1) - g)
+        return solve(fa - jnp.sum(J * lam[:, None], axis=0)), lam
+
+    x, lam = jax.lax.fori_loop(0, iterations, update,
+                               (solve(fa), jnp.zeros((m,), M.dtype)))
+    violation = jnp.sum(J * x[None, :], axis=1) - g
+    lam = lam + alpha * violation
+    zero = jnp.zeros((), M.dtype)
+    return (jnp.where(singular, zero, x), jnp.where(singular, zero, lam), singular,
+            jnp.max(jnp.abs(violation)))
