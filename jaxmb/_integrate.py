@@ -93,15 +93,12 @@ def _initial_step(f0, y0, t_span, rtol, atol):
     return jnp.minimum(h, jnp.abs(t_span))
 
 
-def integrate(f, project, output, y0, times, rtol, atol, max_steps, initial_passes,
-              passes):
+def integrate(f, project, output, y0, times, rtol, atol, max_steps):
     """Integrate y' = f(t, y) from ``times[0]`` through the increasing ``times``.
 
-    ``f(t, y) -> (dy, code)`` and ``project(t, y, passes) -> (y, code)``: ``code`` a
-    :class:`DynamicsStatus`, OK (0) when all is well; ``passes`` (traced) bounds the
-    projection's work: ``initial_passes`` for ``y0``, which may be far from the constraints,
-    ``passes`` after a step. ``output(t, y)`` gives what is kept at each requested time.
-    Returns an :class:`Outcome`.
+    ``f(t, y) -> (dy, code)`` and ``project(t, y) -> (y, code)``: ``code`` a
+    :class:`DynamicsStatus`, OK (0) when all is well; ``y0`` is projected first.
+    ``output(t, y)`` gives what is kept at each requested time. Returns an :class:`Outcome`.
 
     The loop is rotated so that each of f, project and the dense output's projection has one
     call site in the program (its compile time grows with each): an iteration first projects
@@ -166,7 +163,7 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps, initial_pass
         powers = jnp.stack([s, s ** 2, s ** 3, s ** 4])
         return y + h * _combine(jnp.sum(interpolant * powers, axis=1), K)
 
-    def write_outputs(c: Carry, t_new, n_passes, landed):
+    def write_outputs(c: Carry, t_new, landed):
         """Every requested time in (t, t_new] (the first: times[0], at y0 itself) from the
         dense output, projected, where the new state ``landed`` (a while loop, not a
         lax.cond: that costs more)."""
@@ -178,7 +175,7 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps, initial_pass
             i, states = s
             tau = times[i]
             frac = jnp.where(c.first, 0.0, (tau - c.t) / jnp.where(c.first, 1.0, c.h_used))
-            y_tau, _ = project(tau, dense(c.y, c.h_used, c.K, frac), n_passes)
+            y_tau, _ = project(tau, dense(c.y, c.h_used, c.K, frac))
             return i + 1, states.at[i].set(y_tau)
 
         return jax.lax.while_loop(cond, body, (c.i, c.states))
@@ -187,11 +184,10 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps, initial_pass
         # the candidate onto the constraints, and the outputs up to it
         t_new = c.t + c.h_used
         # (unconditional: a lax.cond costs more than the projections of rejected steps)
-        n_passes = jnp.where(c.first, initial_passes, passes)
-        y_proj, pcode = project(t_new, c.candidate, n_passes)
+        y_proj, pcode = project(t_new, c.candidate)
         pcode = jnp.where(jnp.all(jnp.isfinite(y_proj)), pcode, DynamicsStatus.NONFINITE)
         landed = c.pending & (pcode == 0)
-        i, states = write_outputs(c, t_new, n_passes, landed)
+        i, states = write_outputs(c, t_new, landed)
         t = jnp.where(landed, t_new, c.t)
         y = jnp.where(landed, y_proj, c.y)
         code = jnp.where(c.pending & ~landed, _or_nonfinite(pcode), RUNNING)

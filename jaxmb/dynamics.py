@@ -523,24 +523,35 @@ class Simulation(NamedTuple):
             return "\n".join(lines)
         t = np.asarray(self.t)
         ok = _reached(status)
+        # a time the run reached has its state (NaN only at the times after a stop)
+        came = np.all(np.isfinite(np.asarray(self.q)), axis=-1) if np.size(self.q) else ok
         N = status.size
-        lines = [f"{int(ok.sum())} of {N} times reached, t from {t[0]:.6g} to "
-                 f"{t[ok][-1] if ok.any() else t[0]:.6g}; {int(self.steps)} steps, "
+        lines = [f"{int(came.sum())} of {N} times reached, t from {t[0]:.6g} to "
+                 f"{t[came][-1] if came.any() else t[0]:.6g}; {int(self.steps)} steps, "
                  f"{int(self.rejected)} rejected."]
-        if not ok.all():
-            s = DynamicsStatus(int(status[~ok][0]))
-            k = int(np.argmin(ok))
+        passed = came & ~ok  # reached, but the accelerations are not determined there
+        for code in np.unique(status[passed]):
+            s = DynamicsStatus(int(code))
+            at = t[passed & (status == code)]
+            lines.append(f"{at.size} time(s) passed with {s.name} (t = "
+                         f"{', '.join(f'{x:.6g}' for x in at[:5])}{', ...' if at.size > 5 else ''}"
+                         f"): {s.message}")
+        if not came.all():
+            k = int(np.argmin(came))
+            s = DynamicsStatus(int(status[k]))
             lines.append(f"Stopped before t = {t[k]:.6g}: {s.name}: {s.message}")
         if (status == DynamicsStatus.REDUNDANT).any():
             lines.append(f"REDUNDANT: {DynamicsStatus.REDUNDANT.message}")
-        if ok.any():
-            lines.append(f"Constraint drift: max|C| {np.nanmax(np.asarray(self.drift)[ok]):.2e},"
-                         f" max|C_dot| {np.nanmax(np.asarray(self.drift_velocity)[ok]):.2e}.")
+        if came.any():
+            lines.append(f"Constraint drift: max|C| {np.nanmax(np.asarray(self.drift)[came]):.2e},"
+                         f" max|C_dot| {np.nanmax(np.asarray(self.drift_velocity)[came]):.2e}.")
         return "\n".join(lines)
 
 
-_PROJECTION_PASSES = 3  # after a step the state is within the step's tolerance of C = 0
-_INITIAL_PASSES = 20
+# Newton passes of a projection at most: a step leaves the state within its tolerance of
+# C = 0 (a pass or two), but the initial state may be far from it, and near a singular
+# configuration the damped steps of redundant constraints converge slowly
+_PROJECTION_PASSES = 20
 
 
 def _project_positions(cons, q, t, params, passes, redundant):
@@ -594,12 +605,12 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         bad = (status != DynamicsStatus.OK) & (status != DynamicsStatus.REDUNDANT)
         return jnp.concatenate([q_dot, q_ddot]), jnp.where(bad, status, 0)
 
-    def project(t, y, passes):
+    def project(t, y):
         q, q_dot = split(y)
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
             return y, jnp.zeros((), jnp.int32)
-        q = _project_positions(cons, q, t, params, passes, redundant)
+        q = _project_positions(cons, q, t, params, _PROJECTION_PASSES, redundant)
         q_dot = _velocity_projection(cons, q, q_dot, t, params, redundant)
         y = jnp.concatenate([q, q_dot])
         scale = 1.0 + jnp.max(jnp.abs(q))
@@ -618,9 +629,8 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
-    # the initial state may be far from the constraints: more Newton passes for it
     out = integrate(f, project, output, jnp.concatenate([q0, q_dot0]), times, rtol, atol,
-                    max_steps, _INITIAL_PASSES, _PROJECTION_PASSES)
+                    max_steps)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
     failure = out.status
     reached = out.reached

@@ -165,6 +165,26 @@ def test_bricard_model_is_the_benchmark_geometry():
     np.testing.assert_allclose(M[5, 5], 4 * (L * L + 0.01) / 12, rtol=1e-14)
 
 
+def test_n_four_bar_runs_through_its_singular_configurations():
+    """IFToMM A02 with one window: the cranks pass the horizontal, where C_q loses a row of
+    rank, twice in 1.6 s. With redundant=True the run goes through, and B0 follows the exact
+    one-degree-of-freedom motion (to what the penalty leaves at a crossing); the summary
+    names the times passed with SINGULAR, if an output falls on one."""
+    m = models.n_four_bar(windows=1)
+    assert np.max(np.abs(np.asarray(m.constraints.C_dot(m.q0, m.q_dot0, 0.0, m.params)))) \
+        <= 1e-15
+    times = np.linspace(0.0, 1.6, 17)
+    sim = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params, redundant=True)
+    q = np.asarray(sim.q)
+    assert np.isfinite(q).all() and "17 of 17 times reached" in sim.summary()
+    phi, _ = models.n_four_bar_reference(times, windows=1)
+    B0 = q[:, :2] + 0.5 * np.stack([np.cos(q[:, 2]), np.sin(q[:, 2])], axis=1)
+    assert phi[-1] > 3 * np.pi / 2  # past both crossings
+    np.testing.assert_allclose(B0, np.stack([np.sin(phi), np.cos(phi)], axis=1), atol=1e-3)
+    np.testing.assert_allclose(B0[:5], np.stack([np.sin(phi), np.cos(phi)], axis=1)[:5],
+                               atol=1e-8)  # before the first crossing
+
+
 def test_forward_and_inverse_dynamics_under_jit_vmap_and_grad():
     m = models.double_pendulum(angles=(0.4, 1.1))
     dyn = m.dynamics

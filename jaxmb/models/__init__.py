@@ -22,6 +22,8 @@ from ._dynamic import heavy_top_precession as heavy_top_precession
 from ._dynamic import pendulum as pendulum
 from ._dynamic import slider_crank_dynamics as slider_crank_dynamics
 from ._iftomm import bricard as bricard
+from ._iftomm import n_four_bar as n_four_bar
+from ._iftomm import n_four_bar_reference as n_four_bar_reference
 from ._model import Model as Model
 from ._planar import closed_chain as closed_chain
 from ._planar import four_bar as four_bar
@@ -45,6 +47,8 @@ __all__ = [
     "four_bar_mechanism",
     "heavy_top",
     "heavy_top_precession",
+    "n_four_bar",
+    "n_four_bar_reference",
     "pendulum",
     "seed_task3",
     "seed_task3_closed_form",

@@ -8,10 +8,10 @@ import functools
 
 import numpy as np
 
-from ..mechanisms import Mechanism, param, spatial
+from ..mechanisms import Mechanism, param, planar, spatial
 from ._model import Model
 
-__all__ = ["bricard"]
+__all__ = ["bricard", "n_four_bar", "n_four_bar_reference"]
 
 # Bricard's mechanism: the six joint points and axes (global, at the initial configuration,
 # for unit rods) and the axis each rod lies along
@@ -47,9 +47,62 @@ def bricard(length: float = 1.0, mass: float = 1.0, side: float = 0.1,
         "redundant constraint")
 
 
+def n_four_bar(windows: int = 2, length: float = 1.0, mass: float = 1.0,
+               speed: float = 1.0, gravity: float = 9.81) -> Model:
+    """The N-four-bar mechanism, IFToMM benchmark A02: ``windows`` + 1 vertical cranks
+    pinned to the ground at x = 0, L, ..., N L and ``windows`` horizontal couplers joining
+    their tips, all uniform rods of ``length`` and ``mass`` (``m L^2 / 12`` about their
+    middles), gravity along -y. It starts upright, the tip B0 of the first crank moving at
+    ``speed`` along +x.
+
+    One degree of freedom: every crank turns by the same angle phi from the vertical and the
+    couplers translate (:func:`n_four_bar_reference`). Where the cranks lie horizontal
+    (phi = pi/2 + k pi) they align with the couplers: a singular configuration, at which the
+    mechanism momentarily has N + 1 degrees of freedom and C_q loses N rows of rank.
+
+    Bodies ``crank0`` .. ``crankN`` and ``coupler1`` .. ``couplerN`` (planar, x, y, theta at
+    their middles); 3 (2N + 1) coordinates, 6N + 2 equations. The benchmark runs 10 s.
+    """
+    N = int(windows)
+    if N < 1:
+        raise ValueError(f"windows must be at least 1, got {windows}")
+    L, w = float(length), float(speed) / float(length)
+    q0, q_dot0 = [], []
+    for k in range(N + 1):  # upright: the middle at (k L, L / 2), theta = pi / 2
+        q0.append([k * L, L / 2, np.pi / 2])
+        q_dot0.append([w * L / 2, 0.0, -w])
+    for k in range(N):
+        q0.append([(k + 0.5) * L, L, 0.0])
+        q_dot0.append([w * L, 0.0, 0.0])
+    params = {"L": L, "m": float(mass), "g": float(gravity)}
+    return _mechanism(("n_four_bar", N)).to_model(
+        params, np.concatenate(q0), f"N-four-bar mechanism (IFToMM A02), N = {N}: "
+        f"{N + 1} cranks, {N} couplers", np.concatenate(q_dot0))
+
+
+def n_four_bar_reference(t, windows: int = 2, length: float = 1.0, mass: float = 1.0,
+                         speed: float = 1.0, gravity: float = 9.81):
+    """The exact motion of :func:`n_four_bar` by its one degree of freedom: the crank angle
+    phi from the vertical (increasing as B0 moves along +x) obeys I phi'' = W sin(phi), with
+    I = (N + 1) m L^2 / 3 + N m L^2 and W = g ((N + 1) m L / 2 + N m L), from Lagrange's
+    equation; integrated by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-13). Returns
+    (phi, phi_dot) at the times ``t`` (increasing, from 0); B0 is at (L sin phi, L cos phi)."""
+    from scipy.integrate import solve_ivp
+
+    N, L, m = int(windows), float(length), float(mass)
+    inertia = (N + 1) * m * L * L / 3 + N * m * L * L
+    weight = gravity * ((N + 1) * m * L / 2 + N * m * L)
+    t = np.asarray(t, dtype=np.float64)
+    sol = solve_ivp(lambda _, y: [y[1], weight / inertia * np.sin(y[0])], (0.0, t[-1]),
+                    [0.0, speed / L], method="DOP853", t_eval=t, rtol=1e-13, atol=1e-13)
+    return sol.y[0], sol.y[1]
+
+
 @functools.cache
-def _mechanism(name: str) -> Mechanism:
+def _mechanism(name) -> Mechanism:
     """The mechanism of one ready model, built once: its geometry and masses are params."""
+    if isinstance(name, tuple) and name[0] == "n_four_bar":
+        return _n_four_bar_mechanism(name[1])
     if name != "bricard":
         raise KeyError(name)
     mech = Mechanism("spatial", name="bricard", gravity=(0.0, -param("g"), 0.0))
@@ -74,4 +127,20 @@ def _mechanism(name: str) -> Mechanism:
                                   _BRICARD_AXES[k + 1]))
     mech.add(spatial.revolute(rods[4], mech.ground, half(4, 5), tuple(L * v for v in P[5]),
                               _BRICARD_AXES[5]))
+    return mech
+
+
+def _n_four_bar_mechanism(N: int) -> Mechanism:
+    mech = Mechanism("planar", name=f"n_four_bar_{N}", gravity=(0.0, -param("g")))
+    L, m = param("L"), param("m")
+    inertia = m * L * L / 12
+    cranks = [mech.add_body(f"crank{k}", x=float(k), y=0.5, theta=np.pi / 2, mass=m,
+                            inertia=inertia) for k in range(N + 1)]
+    couplers = [mech.add_body(f"coupler{k + 1}", x=k + 0.5, y=1.0, mass=m, inertia=inertia)
+                for k in range(N)]
+    for k, crank in enumerate(cranks):
+        mech.add(planar.revolute(mech.ground, crank, (k * L, 0.0), (-L / 2, 0.0)))
+    for k, coupler in enumerate(couplers):
+        mech.add(planar.revolute(cranks[k], coupler, (L / 2, 0.0), (-L / 2, 0.0)),
+                 planar.revolute(cranks[k + 1], coupler, (L / 2, 0.0), (L / 2, 0.0)))
     return mech
