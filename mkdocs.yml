@@ -57,6 +57,7 @@ nav:
       - Dynamics: dynamics.md
       - The command line: cli.md
       - Performance: performance.md
+      - IFToMM benchmarks: iftomm.md
   - Contributing:
       - Design: design.md
       - Internals: internals.md
