@@ -100,10 +100,10 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
     :class:`DynamicsStatus`, OK (0) when all is well; ``y0`` is projected first.
     ``output(t, y)`` gives what is kept at each requested time. Returns an :class:`Outcome`.
 
-    The loop is rotated so that each of f, project and the dense output's projection has one
-    call site in the program (its compile time grows with each): an iteration first projects
-    the state the previous one accepted (the first: ``y0``) and writes the outputs up to it,
-    then tries a step from there, whose first stage is f at that state.
+    Each of f and project has one call site in the program (its compile time grows with
+    each): an iteration of the loop projects one state, the dense output at the next
+    requested time before the last accepted step's end, or that end itself (the first: y0),
+    which is then committed and a step is tried from it, its first stage f at that state.
     """
     dtype = y0.dtype
     N = times.shape[0]
@@ -137,25 +137,17 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
     nodes = jnp.asarray(np.append(_C, 1.0), dtype)
     error_weights = jnp.asarray(_E, dtype)
 
-    def stages(t, y, h, first):
-        """The seven stages from (t, y), and the codes f gave at stage 0 (the state itself)
-        and at the others (the step); the first step's size comes from stage 0."""
+    def stages(t, y, h):
+        """The seven stages of a step of size h from (t, y), stage 0 f at the state itself;
+        the codes f gave at each."""
         def stage(s, carry):
-            K, h, c0, code = carry
+            K, codes = carry
             k, c = f(t + nodes[s] * h, y + h * _combine(tableau[s], K))
-            at_state = s == 0
-            h = jnp.where(at_state & first, jax.lax.stop_gradient(
-                _initial_step(k, y, t_end - t, rtol, atol)), h)
-            h = jnp.where(at_state, jnp.minimum(h, t_end - t), h)  # land on the last time
-            c0 = jnp.where(at_state, jnp.where(jnp.all(jnp.isfinite(k)), c,
-                                               _or_nonfinite(c)), c0)
-            return K.at[s].set(k), h, c0, jnp.where(at_state, code, jnp.maximum(code, c))
+            return K.at[s].set(k), codes.at[s].set(c)
 
-        zero = jnp.zeros((), jnp.int32)
-        K, h, c0, codes = jax.lax.fori_loop(0, 7, stage, (jnp.zeros((7,) + y.shape, dtype), h,
-                                                          zero, zero))
-        y_new = y + h * _combine(tableau[6], K)
-        return K, h, y_new, h * _combine(error_weights, K), codes, c0
+        K, codes = jax.lax.fori_loop(0, 7, stage, (jnp.zeros((7,) + y.shape, dtype),
+                                                   jnp.zeros((7,), jnp.int32)))
+        return K, y + h * _combine(tableau[6], K), h * _combine(error_weights, K), codes
 
     interpolant = jnp.asarray(_P, dtype)
 
@@ -163,60 +155,76 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
         powers = jnp.stack([s, s ** 2, s ** 3, s ** 4])
         return y + h * _combine(jnp.sum(interpolant * powers, axis=1), K)
 
-    def write_outputs(c: Carry, t_new, landed):
-        """Every requested time in (t, t_new] (the first: times[0], at y0 itself) from the
-        dense output, projected, where the new state ``landed`` (a while loop, not a
-        lax.cond: that costs more)."""
-        def cond(s):
-            i, _ = s
-            return landed & (i < N) & (times[jnp.minimum(i, N - 1)] <= t_new)
+    def step(c: Carry):
+        """One projection: of the next output's dense point, or of the candidate (then it
+        is committed and a step is tried from it)."""
+        t_cand = c.t + c.h_used
+        tau = times[jnp.minimum(c.i, N - 1)]
+        # the outputs before the candidate come from the dense output of its step; one at
+        # the candidate's time is the candidate itself
+        at_output = c.pending & ~c.first & (c.i < N) & (tau < t_cand)
+        frac = (tau - c.t) / jnp.where(c.h_used > 0, c.h_used, 1.0)
+        arg_t = jnp.where(at_output, tau, t_cand)
+        arg_y = jnp.where(at_output, dense(c.y, c.h_used, c.K, frac), c.candidate)
+        # (after a rejected step too, where nothing waits: a lax.cond costs more than the
+        # projections it would skip)
+        y_proj, pcode = project(arg_t, arg_y)
+        pcode = jnp.where(jnp.all(jnp.isfinite(y_proj)), pcode, DynamicsStatus.NONFINITE)
+        i = c.i
+        states = c.states.at[jnp.minimum(i, N - 1)].set(
+            jnp.where(at_output, y_proj, c.states[jnp.minimum(i, N - 1)]))
+        i = i + at_output.astype(jnp.int32)
+        committing = c.pending & ~at_output
+        landed = committing & (pcode == 0)
+
+        def cond(s):  # the requested times at the candidate's (the first: times[0])
+            i_, _ = s
+            return landed & (i_ < N) & (times[jnp.minimum(i_, N - 1)] <= t_cand)
 
         def body(s):
-            i, states = s
-            tau = times[i]
-            frac = jnp.where(c.first, 0.0, (tau - c.t) / jnp.where(c.first, 1.0, c.h_used))
-            y_tau, _ = project(tau, dense(c.y, c.h_used, c.K, frac))
-            return i + 1, states.at[i].set(y_tau)
+            i_, st = s
+            return i_ + 1, st.at[i_].set(y_proj)
 
-        return jax.lax.while_loop(cond, body, (c.i, c.states))
-
-    def step(c: Carry):
-        # the candidate onto the constraints, and the outputs up to it
-        t_new = c.t + c.h_used
-        # (unconditional: a lax.cond costs more than the projections of rejected steps)
-        y_proj, pcode = project(t_new, c.candidate)
-        pcode = jnp.where(jnp.all(jnp.isfinite(y_proj)), pcode, DynamicsStatus.NONFINITE)
-        landed = c.pending & (pcode == 0)
-        i, states = write_outputs(c, t_new, landed)
-        t = jnp.where(landed, t_new, c.t)
+        i, states = jax.lax.while_loop(cond, body, (i, states))
+        t = jnp.where(landed, t_cand, c.t)
         y = jnp.where(landed, y_proj, c.y)
-        code = jnp.where(c.pending & ~landed, _or_nonfinite(pcode), RUNNING)
-        code = jnp.where((code == RUNNING) & (c.steps >= max_steps) & (i < N),
+        code = jnp.where(committing & ~landed, _or_nonfinite(pcode), RUNNING)
+        code = jnp.where((code == RUNNING) & ~at_output & (c.steps >= max_steps) & (i < N),
                          DynamicsStatus.MAX_STEPS, code)
         code = jnp.where(i >= N, _OK, code)
 
-        # a step from there
-        K, h, y_new, err, codes, c0 = stages(t, y, c.h, c.first)
+        # a step from the committed state (or a retry with a smaller one); the first is only
+        # f at y0, which gives the first step's size
+        trying = ~at_output & (code == RUNNING)
+        h = jnp.where(c.first, 0.0, jnp.minimum(c.h, t_end - t))  # land on the last time
+        K, y_new, err, codes = jax.lax.cond(
+            trying, lambda: stages(t, y, h),
+            lambda: (c.K, c.candidate, jnp.zeros_like(y), jnp.zeros((7,), jnp.int32)))
+        c0 = jnp.where(jnp.all(jnp.isfinite(K[0])), codes[0], _or_nonfinite(codes[0]))
+        step_code = jnp.max(codes[1:])
         norm = jax.lax.stop_gradient(_error_norm(err, y, y_new, rtol, atol))
-        fine = (codes == 0) & jnp.isfinite(norm)
+        fine = (step_code == 0) & jnp.isfinite(norm)
         accept = fine & (norm <= 1.0)
         factor = jnp.where(fine, jnp.clip(_SAFETY * jnp.where(norm > 0, norm, 1e-10) ** -0.2,
                                           _MIN_FACTOR, _MAX_FACTOR), _MIN_FACTOR)
         factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
-        h_next = jax.lax.stop_gradient(h * factor)
+        h_next = jax.lax.stop_gradient(jnp.where(
+            c.first, _initial_step(K[0], y, t_end - t, rtol, atol), h * factor))
         # what stops the run: a state that f or project refused (NONFINITE where they gave
         # no code; a refused start reaches no time), a step below the resolution of t (the
         # code of the stages that failed on the way down, if any), or max_steps
-        running = code == RUNNING
-        refused = running & (c0 != _OK)
+        refused = trying & (c0 != _OK)
         code = jnp.where(refused, c0, code)
         i = jnp.where(refused & c.first, 0, i)
-        tried = running & ~refused
-        failure = jnp.where(fine, c.failure, jnp.maximum(codes, c.failure))
+        tried = trying & ~refused & ~c.first
+        failure = jnp.where(tried & ~fine, jnp.maximum(step_code, c.failure), c.failure)
         underflow = jnp.where(failure > _OK, failure, DynamicsStatus.STEP_SIZE_UNDERFLOW)
         code = jnp.where(tried & (h_next <= 10 * eps * jnp.abs(t + h)), underflow, code)
-        return Carry(t, y, K, h_next, h, y_new, (code == RUNNING) & accept,
-                     jnp.zeros((), bool), i, states, code.astype(jnp.int32), failure,
+        pending = jnp.where(at_output, c.pending, (code == RUNNING) & tried & accept)
+        moved = trying & ~refused
+        return Carry(t, y, jnp.where(tried, K, c.K), jnp.where(moved, h_next, c.h),
+                     jnp.where(tried, h, c.h_used), jnp.where(tried, y_new, c.candidate),
+                     pending, c.first & ~moved, i, states, code.astype(jnp.int32), failure,
                      c.steps + tried.astype(jnp.int32),
                      c.rejected + (tried & ~accept).astype(jnp.int32))
 
