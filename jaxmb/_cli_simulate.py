@@ -69,6 +69,8 @@ Examples:
   jaxmb simulate heavy-top --t-end 1 --animate top.gif
   jaxmb simulate andrews-squeezer --csv andrews.csv      (to t = 0.03 s, the test set's end)
   jaxmb simulate bricard --plot bricard.png              (IFToMM A04: 10 s, redundant joints)
+  jaxmb simulate n-four-bar --redundant                  (IFToMM A02, through its singular
+                                                          configurations)
   jaxmb simulate pendulum --param L=2 --coords theta_bob --plot long.png
   jaxmb simulate my_mechanism.py:build --t-end 5 --csv my.csv
 """
@@ -85,16 +87,18 @@ def _ready_builders():
         "heavy-top": models.heavy_top,
         "andrews-squeezer": lambda: models.andrews_squeezer(driven=False),
         "bricard": models.bricard,
+        "n-four-bar": models.n_four_bar,
     }
 
 
 READY_NAMES_DYNAMIC = ("pendulum", "double-pendulum", "slider-crank-dynamics",
-                       "slider-crank-driven", "heavy-top", "andrews-squeezer", "bricard")
+                       "slider-crank-driven", "heavy-top", "andrews-squeezer", "bricard",
+                       "n-four-bar")
 # the ready models with mass built from jaxmb.mechanisms, which --animate can draw
 ANIMATED_NAMES = ("pendulum", "double-pendulum", "slider-crank-dynamics",
-                  "slider-crank-driven", "heavy-top", "bricard")
+                  "slider-crank-driven", "heavy-top", "bricard", "n-four-bar")
 # --t-end when not given: the span of the model's reference problem, else DEFAULT_T_END
-_T_END = {"andrews-squeezer": 0.03, "bricard": 10.0}
+_T_END = {"andrews-squeezer": 0.03, "bricard": 10.0, "n-four-bar": 10.0}
 DEFAULT_T_END = 2.0
 
 
@@ -127,8 +131,8 @@ def add_parser(sub):
     p.add_argument("--t-start", type=float, default=0.0, metavar="T0",
                    help="first time, s (default 0): the initial state is taken there")
     p.add_argument("--t-end", type=float, default=None, metavar="T",
-                   help=f"last time, s (default {DEFAULT_T_END:g}; 0.03 for andrews-squeezer "
-                        f"and 10 for bricard, the spans of their benchmark problems)")
+                   help=f"last time, s (default {DEFAULT_T_END:g}; 0.03 for andrews-squeezer, "
+                        f"10 for bricard and n-four-bar, the spans of their benchmark problems)")
     p.add_argument("--steps", type=int_at_least(1), default=100, metavar="N",
                    help="number of output steps (default 100; N + 1 samples); the integrator "
                         "chooses its own steps between them")
@@ -138,6 +142,10 @@ def add_parser(sub):
                    help="absolute error tolerance per step (default 1e-10)")
     p.add_argument("--max-steps", type=int_at_least(1), default=100_000, metavar="N",
                    help="most integration steps before giving up (default 100000)")
+    p.add_argument("--redundant", action="store_true",
+                   help="solve for redundant constraints or through singular configurations "
+                        "(augmented Lagrangian accelerations, minimum-norm multipliers); "
+                        "taken anyway where C_q has dependent rows at the start")
     p.add_argument("--csv", metavar="FILE", help="write the motion to this CSV file")
     p.add_argument("--plot", metavar="FILE.png", help="plot the chosen coordinates to this PNG")
     p.add_argument("--coords", nargs="+", metavar="NAME",
@@ -243,12 +251,17 @@ def _run(args) -> int:
     if extra > 0:
         print(f"  redundant constraints: {extra} dependent row(s) of C_q at the start; "
               f"simulating with redundant=True (minimum-norm multipliers)")
+    elif args.redundant:
+        print("  --redundant: the augmented Lagrangian solve (redundant=True)")
     res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, rtol=args.rtol,
-                         atol=args.atol, max_steps=args.max_steps, redundant=extra > 0)
+                         atol=args.atol, max_steps=args.max_steps,
+                         redundant=extra > 0 or args.redundant)
     res.q.block_until_ready()
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot, lam = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot, res.lam))
-    ok = np.asarray(res.ok)
+    # the times the run reached (where it went through a singular configuration too: the
+    # summary lists those); NaN only after a stop
+    ok = np.all(np.isfinite(q), axis=1)
     print("  " + res.summary().replace("\n", "\n  "))
     print(f"  simulation (compile + run): {wall:.2f} s")
     mech = getattr(model, "mechanism", None)

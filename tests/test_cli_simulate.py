@@ -24,9 +24,9 @@ HALF_PERIOD = float(2 * np.sqrt(L / G) * ellipk(np.sin(np.pi / 4) ** 2))
 PENDULUM_STEPS = "20"  # all pendulum runs use 21 samples, so they share one compilation
 # the ready models of `jaxmb simulate` (docs/cli.md), and those it can animate
 READY = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
-         "heavy-top", "andrews-squeezer")
+         "heavy-top", "andrews-squeezer", "bricard", "n-four-bar")
 ANIMATED = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
-            "heavy-top")
+            "heavy-top", "bricard", "n-four-bar")
 
 
 def read_csv(path):
@@ -140,7 +140,8 @@ def test_ready_models_with_mass_and_their_mechanisms():
              "slider-crank-dynamics": models.slider_crank_dynamics(driven=False),
              "slider-crank-driven": models.slider_crank_dynamics(driven=True),
              "heavy-top": models.heavy_top(),
-             "andrews-squeezer": models.andrews_squeezer(driven=False)}
+             "andrews-squeezer": models.andrews_squeezer(driven=False),
+             "bricard": models.bricard(), "n-four-bar": models.n_four_bar()}
     assert set(ready) == set(READY)
     for name, model in ready.items():
         assert model.dynamics is not None and model.q_dot0 is not None, name
