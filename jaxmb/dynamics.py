@@ -253,9 +253,11 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
     lam, as smooth functions of the state, with no rank decision). ``classify``: a redundant
     solve's status tells REDUNDANT (C_q rank deficient, by its singular values) from OK, and
     SINGULAR where C_q q_ddot = gamma is not met (gamma outside the range of C_q: a singular
-    configuration); without it (an integration's stages, off the constraints by the step's
-    error, where the redundant rows need not agree) it says REDUNDANT unless the augmented
-    mass matrix is singular."""
+    configuration), to eps^(1/3) (6e-6 in float64, 5e-3 in float32) of max|C_q| max|q_ddot|
+    + max|gamma|: far above what the iterations leave, far below what such a gamma gives.
+    Without it (an integration's stages, off the constraints by the step's error, where the
+    redundant rows need not agree) it says REDUNDANT unless the augmented mass matrix is
+    singular."""
     cons = dyn.constraints
     n = q.shape[0]
     M = dyn.M(q, params)
@@ -274,7 +276,8 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
         status = jnp.where(singular, DynamicsStatus.SINGULAR, DynamicsStatus.REDUNDANT)
         if classify and m:
             scale = jnp.max(jnp.abs(J)) * jnp.max(jnp.abs(q_ddot)) + jnp.max(jnp.abs(gamma))
-            status = jnp.where(violation <= _CONSISTENT * scale,
+            consistent = violation <= jnp.finfo(q.dtype).eps ** (1 / 3) * scale
+            status = jnp.where(consistent,
                                jnp.where(_rank_deficient(J), status, DynamicsStatus.OK),
                                DynamicsStatus.SINGULAR)
     else:
@@ -283,12 +286,6 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
     status = jnp.where(finite & jnp.all(jnp.isfinite(q_ddot)) & jnp.all(jnp.isfinite(lam)),
                        status, DynamicsStatus.NONFINITE)
     return q_ddot, lam, status.astype(jnp.int32)
-
-
-# a redundant solve is consistent where max|C_q q_ddot - gamma| <= this times
-# (max|C_q| max|q_ddot| + max|gamma|): far above what the iterations leave, far below what
-# a singular configuration with gamma outside the range of C_q does
-_CONSISTENT = 1e-6
 
 
 def _rank_deficient(J):
