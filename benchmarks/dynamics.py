@@ -88,7 +88,7 @@ TARGET = 20.0
 STIFF_K = (1e4, 1e6, 1e8)
 STIFF_RTOL, STIFF_ATOL = 1e-6, 1e-8
 MAX_STEPS = 1_000_000
-EVALS_PER_STEP = 7  # jaxmb's saddle solves per attempted step: six stages and one at the new point
+EVALS_PER_STEP = 7  # jaxmb's saddle solves per attempted step: seven stages, the first at the state
 
 
 # --------------------------------------------------------------------------------- problem

@@ -148,10 +148,12 @@ def _table(rows, device):
             lines.append(f"| {key} {NAMES[key]} | — | — | not yet a ready model | — | — | "
                          f"{OPENSIM_S[key]} s | — | — | — |")
             continue
+        stopped = "" if r["reached"] else " (stopped early)"
+        self_ref = " (self)" if key == "A04" else ""
         lines.append(
-            f"| {key} {NAMES[key]} | {r['n']}, {r['m']} | {r['T']:g} s | {r['steps']} "
+            f"| {key} {NAMES[key]} | {r['n']}, {r['m']} | {r['T']:g} s | {r['steps']}{stopped} "
             f"({r['rejected']}) | {r['compile']:.1f} s | {r['warm'] * 1e3:.0f} ms | "
-            f"{OPENSIM_S[key]} s | {r['balance']:.1e} J | {r['error']:.1e} | "
+            f"{OPENSIM_S[key]} s | {r['balance']:.1e} J | {r['error']:.1e}{self_ref} | "
             f"{r['drift']:.1e} |")
     return "\n".join(lines)
 

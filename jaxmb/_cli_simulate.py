@@ -69,8 +69,8 @@ Examples:
   jaxmb simulate heavy-top --t-end 1 --animate top.gif
   jaxmb simulate andrews-squeezer --csv andrews.csv      (to t = 0.03 s, the test set's end)
   jaxmb simulate bricard --plot bricard.png              (IFToMM A04: 10 s, redundant joints)
-  jaxmb simulate n-four-bar --redundant                  (IFToMM A02, through its singular
-                                                          configurations)
+  jaxmb simulate n-four-bar                              (IFToMM A02, through its singular
+                                                          configurations: --redundant itself)
   jaxmb simulate pendulum --param L=2 --coords theta_bob --plot long.png
   jaxmb simulate my_mechanism.py:build --t-end 5 --csv my.csv
 """
@@ -99,6 +99,8 @@ ANIMATED_NAMES = ("pendulum", "double-pendulum", "slider-crank-dynamics",
                   "slider-crank-driven", "heavy-top", "bricard", "n-four-bar")
 # --t-end when not given: the span of the model's reference problem, else DEFAULT_T_END
 _T_END = {"andrews-squeezer": 0.03, "bricard": 10.0, "n-four-bar": 10.0}
+# the ready models that go through singular configurations: the redundant solve by default
+_REDUNDANT = ("n-four-bar",)
 DEFAULT_T_END = 2.0
 
 
@@ -145,7 +147,8 @@ def add_parser(sub):
     p.add_argument("--redundant", action="store_true",
                    help="solve for redundant constraints or through singular configurations "
                         "(augmented Lagrangian accelerations, minimum-norm multipliers); "
-                        "taken anyway where C_q has dependent rows at the start")
+                        "taken anyway where C_q has dependent rows at the start, and for "
+                        "n-four-bar")
     p.add_argument("--csv", metavar="FILE", help="write the motion to this CSV file")
     p.add_argument("--plot", metavar="FILE.png", help="plot the chosen coordinates to this PNG")
     p.add_argument("--coords", nargs="+", metavar="NAME",
@@ -251,17 +254,19 @@ def _run(args) -> int:
     if extra > 0:
         print(f"  redundant constraints: {extra} dependent row(s) of C_q at the start; "
               f"simulating with redundant=True (minimum-norm multipliers)")
-    elif args.redundant:
-        print("  --redundant: the augmented Lagrangian solve (redundant=True)")
+    elif args.redundant or label in _REDUNDANT:
+        why = "--redundant" if args.redundant else "its singular configurations"
+        print(f"  {why}: the augmented Lagrangian solve (redundant=True)")
+    redundant = extra > 0 or args.redundant or label in _REDUNDANT
     res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, rtol=args.rtol,
                          atol=args.atol, max_steps=args.max_steps,
-                         redundant=extra > 0 or args.redundant)
+                         redundant=True if redundant else None)
     res.q.block_until_ready()
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot, lam = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot, res.lam))
     # the times the run reached (where it went through a singular configuration too: the
-    # summary lists those); NaN only after a stop
-    ok = np.all(np.isfinite(q), axis=1)
+    # summary lists those)
+    ok = np.asarray(res.reached)
     print("  " + res.summary().replace("\n", "\n  "))
     print(f"  simulation (compile + run): {wall:.2f} s")
     mech = getattr(model, "mechanism", None)

@@ -116,6 +116,7 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
         K: Any  # the stages of the step from (t, y) that gave the candidate
         h: Any  # the next step to try
         h_used: Any  # the step that gave the candidate
+        t_cand: Any  # its time (t_end itself when the step was cut to land there)
         candidate: Any  # a state that passed the error test, not yet projected
         pending: Any  # whether there is one (the first: y0)
         first: Any
@@ -158,7 +159,7 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
     def step(c: Carry):
         """One projection: of the next output's dense point, or of the candidate (then it
         is committed and a step is tried from it)."""
-        t_cand = c.t + c.h_used
+        t_cand = c.t_cand
         tau = times[jnp.minimum(c.i, N - 1)]
         # the outputs before the candidate come from the dense output of its step; one at
         # the candidate's time is the candidate itself
@@ -193,10 +194,13 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
                          DynamicsStatus.MAX_STEPS, code)
         code = jnp.where(i >= N, _OK, code)
 
-        # a step from the committed state (or a retry with a smaller one); the first is only
-        # f at y0, which gives the first step's size
-        trying = ~at_output & (code == RUNNING)
-        h = jnp.where(c.first, 0.0, jnp.minimum(c.h, t_end - t))  # land on the last time
+        # a step from the committed state (or a retry with a smaller one); the first attempt
+        # (h = 0, not counted) judges y0 by f there and gives the first step's size, also
+        # where y0 is the only requested time
+        trying = ~at_output & ((code == RUNNING) | (c.first & landed))
+        landing = c.h >= t_end - t  # the step is cut to land on the last time
+        h = jnp.where(c.first, 0.0, jnp.where(landing, t_end - t, c.h))
+        t_new = jnp.where(landing & ~c.first, t_end, t + h)
         K, y_new, err, codes = jax.lax.cond(
             trying, lambda: stages(t, y, h),
             lambda: (c.K, c.candidate, jnp.zeros_like(y), jnp.zeros((7,), jnp.int32)))
@@ -219,18 +223,21 @@ def integrate(f, project, output, y0, times, rtol, atol, max_steps):
         tried = trying & ~refused & ~c.first
         failure = jnp.where(tried & ~fine, jnp.maximum(step_code, c.failure), c.failure)
         underflow = jnp.where(failure > _OK, failure, DynamicsStatus.STEP_SIZE_UNDERFLOW)
-        code = jnp.where(tried & (h_next <= 10 * eps * jnp.abs(t + h)), underflow, code)
+        # (an accepted step onto the last time finishes the run whatever its size)
+        code = jnp.where(tried & ~(accept & landing) & (h_next <= 10 * eps * jnp.abs(t_new)),
+                         underflow, code)
         pending = jnp.where(at_output, c.pending, (code == RUNNING) & tried & accept)
         moved = trying & ~refused
         return Carry(t, y, jnp.where(tried, K, c.K), jnp.where(moved, h_next, c.h),
-                     jnp.where(tried, h, c.h_used), jnp.where(tried, y_new, c.candidate),
+                     jnp.where(tried, h, c.h_used), jnp.where(tried, t_new, c.t_cand),
+                     jnp.where(tried, y_new, c.candidate),
                      pending, c.first & ~moved, i, states, code.astype(jnp.int32), failure,
                      c.steps + tried.astype(jnp.int32),
                      c.rejected + (tried & ~accept).astype(jnp.int32))
 
     zero = jnp.zeros((), jnp.int32)
     init = Carry(t0, y0, jnp.zeros((7,) + y0.shape, dtype), jnp.zeros((), dtype),
-                 jnp.zeros((), dtype), y0, jnp.ones((), bool), jnp.ones((), bool), zero,
+                 jnp.zeros((), dtype), t0, y0, jnp.ones((), bool), jnp.ones((), bool), zero,
                  jnp.broadcast_to(y0, (N,) + y0.shape), jnp.asarray(RUNNING, jnp.int32), zero,
                  zero, zero)
     out = jax.lax.while_loop(lambda c: c.code == RUNNING, step, init)

@@ -482,8 +482,9 @@ class Simulation(NamedTuple):
       q, q_dot, q_ddot: positions, velocities, accelerations, (N, n); NaN at times not
         reached.
       lam: the multipliers, (N, m) (the constraint forces are -C_q^T lam).
-      status: a :class:`DynamicsStatus` code per time: OK (or REDUNDANT) where reached, the
-        reason the run stopped at the times after it.
+      status: a :class:`DynamicsStatus` code per time: where reached, OK, REDUNDANT, or
+        SINGULAR where the run went through a singular configuration (the accelerations are
+        not determined there); at the times after a stop, the reason it stopped.
       drift: max|C| at each time, (N,); drift_velocity: max|C_dot|, (N,).
       steps, rejected: accepted and rejected integration steps in all.
     """
@@ -504,12 +505,18 @@ class Simulation(NamedTuple):
         """Boolean per time: reached, with determined accelerations."""
         return _reached(self.status)
 
+    @property
+    def reached(self):
+        """Boolean per time: the run got there (its state is finite), whatever the status."""
+        return jnp.all(jnp.isfinite(self.q), axis=-1) if self.q.shape[-1] else \
+            jnp.ones(self.q.shape[:-1], bool)
+
     def summary(self) -> str:
         """A readable account of the run (eagerly: it reads the values)."""
         status = np.asarray(self.status)
         if status.ndim > 1:  # a batch of runs
             status = status.reshape(-1, status.shape[-1])
-            ok = np.all(_reached(status), axis=1)
+            ok = np.asarray(self.reached).reshape(status.shape).all(axis=1)
             lines = [f"{int(ok.sum())} of {status.shape[0]} trajectories reached every time."]
             for s in DynamicsStatus:
                 c = int(np.sum(status[~ok, -1] == s))
@@ -520,8 +527,7 @@ class Simulation(NamedTuple):
             return "\n".join(lines)
         t = np.asarray(self.t)
         ok = _reached(status)
-        # a time the run reached has its state (NaN only at the times after a stop)
-        came = np.all(np.isfinite(np.asarray(self.q)), axis=-1) if np.size(self.q) else ok
+        came = np.asarray(self.reached)
         N = status.size
         lines = [f"{int(came.sum())} of {N} times reached, t from {t[0]:.6g} to "
                  f"{t[came][-1] if came.any() else t[0]:.6g}; {int(self.steps)} steps, "
@@ -702,7 +708,7 @@ def _float_fields(sim: Simulation):
 class _Mode(NamedTuple):
     """The static options of a simulation kernel."""
 
-    redundant: bool  # the saddle system by the pseudo-inverse (minimum-norm lam)
+    redundant: bool  # the saddle system by augmented Lagrangian iterations (minimum-norm lam)
 
 
 def _mode(redundant) -> _Mode:
@@ -749,13 +755,15 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-
       rtol, atol: the step error tolerances, relative and absolute, per component of (q,
         q_dot).
       max_steps: the most steps (accepted or not) before giving up (status MAX_STEPS).
-      redundant: solve the saddle system for the minimum-norm lam (redundant constraints,
-        C_q rank deficient). ``None`` (the default): True where the structure of C_q forces
-        dependent rows (more rows than coordinates, or structural rank below m), else
-        False. Constraints that are redundant only numerically (Bricard's mechanism:
-        jaxmb.degrees_of_freedom shows it) need ``redundant=True``: eagerly, a
-        ``ValueError`` says so; under a trace, where the values are unknown, the run stops at
-        once with status SINGULAR.
+      redundant: solve the saddle system by augmented Lagrangian iterations, for
+        redundant constraints (C_q rank deficient everywhere, as in Bricard's mechanism) or
+        through singular configurations (C_q losing rank at some states): smooth
+        accelerations, lam the minimum-norm multipliers to about 1e-10 of the forces.
+        ``None`` (the default): True where the structure of C_q forces dependent rows
+        (more rows than coordinates, or structural rank below m), else False. Constraints
+        that are redundant only numerically (Bricard's mechanism: jaxmb.degrees_of_freedom
+        shows it) need ``redundant=True``: eagerly, a ``ValueError`` says so; under a trace,
+        where the values are unknown, the run stops at once with status SINGULAR.
 
     Returns:
       :class:`Simulation` with ``q``, ``q_dot``, ``q_ddot`` (N, n), ``lam`` (N, m), a

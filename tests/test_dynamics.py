@@ -479,6 +479,45 @@ def test_a_run_that_cannot_finish_says_why():
     assert "MAX_STEPS" in short.summary()
 
 
+def test_edge_times_one_time_a_refused_start_and_a_last_step_onto_the_end():
+    """One requested time, a start that f refuses (with one time as with two), and float32
+    spans whose last step, cut to land on the end, is a few ulps long: each run says what
+    happened, and the last one reaches its end."""
+    m = models.pendulum()
+    one = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, np.array([0.0]), m.params)
+    assert one.ok.all() and bool(one.reached[0])
+    massless = jaxmb.Dynamics(m.constraints, lambda q, p: jnp.zeros((3, 3)), m.dynamics.forces)
+    for times in (np.array([0.0]), np.array([0.0, 0.5])):
+        refused = jaxmb.simulate(massless, m.q0, m.q_dot0, times, m.params)
+        assert (np.asarray(refused.status) == DynamicsStatus.SINGULAR).all()
+        assert not np.asarray(refused.reached).any()
+    bob = Mechanism("planar", name="spring_bob")
+    b = bob.add_body("bob", mass=1.0, inertia=1.0)
+    bob.add(planar.spring_damper(bob.ground, b, stiffness=4.0, length=1.0))
+    dyn = bob.dynamics()
+    q0 = np.array([1.5, 0.0, 0.0], np.float32)
+    for end in (0.9969043, 0.9708233, 0.9760841, 0.9873881):  # found to end one step short
+        run = jaxmb.simulate(dyn, q0, np.zeros(3, np.float32), np.array([0.0, end], np.float32),
+                             rtol=1e-3, atol=1e-3)
+        assert run.ok.all(), (end, run.summary())
+
+
+def test_summary_lists_the_times_passed_with_singular_apart_from_a_stop():
+    nan = np.nan
+    sim = jaxmb.Simulation(
+        t=np.array([0.0, 1.0, 2.0, 3.0]), q=np.array([[0.0], [1.0], [2.0], [nan]]),
+        q_dot=np.zeros((4, 1)), q_ddot=np.zeros((4, 1)), lam=np.zeros((4, 0)),
+        status=np.array([0, DynamicsStatus.SINGULAR, 0, DynamicsStatus.MAX_STEPS]),
+        drift=np.zeros(4), drift_velocity=np.zeros(4), steps=np.int32(9),
+        rejected=np.int32(1))
+    text = sim.summary()
+    assert "3 of 4 times reached, t from 0 to 2" in text
+    assert "1 time(s) passed with SINGULAR (t = 1)" in text
+    assert "Stopped before t = 3: MAX_STEPS" in text
+    np.testing.assert_array_equal(np.asarray(sim.reached), [True, True, True, False])
+    np.testing.assert_array_equal(np.asarray(sim.ok), [True, False, True, False])
+
+
 def test_bad_arguments_raise_clear_errors():
     m = models.pendulum()
     with pytest.raises(TypeError, match="mass_matrix must take"):

@@ -71,14 +71,15 @@ def damped_minimum_norm(J, b, damped=True):
     out smoothly those far below it: dependent rows (redundant constraints), which rounding or
     a state off the constraints gives tiny nonzero singular values, cost no rank decision.
     Newton passes with it converge by a factor of about delta / sigma^2 each. ``singular``:
-    J J^T + delta D is not positive definite (a zero row; undamped, dependent rows); then
-    x = 0."""
+    J J^T (+ delta D) is not positive definite (undamped: dependent rows or a zero row; damped:
+    J is all zero); then x = 0."""
     # products written out: under vmap a product of tiny matrices becomes a batched matmul
     # that costs more than its arithmetic
     A = jnp.sum(J[:, None, :] * J[None, :, :], axis=-1)
-    if damped:
-        delta = jnp.sqrt(jnp.finfo(J.dtype).eps)
-        A = A + jnp.diag(delta * jnp.diagonal(A))
+    if damped:  # (a zero row is damped too, by a floor: its step is then zero, not all)
+        eps = jnp.finfo(J.dtype).eps
+        diag = jnp.diagonal(A)
+        A = A + jnp.diag(jnp.sqrt(eps) * jnp.maximum(diag, eps * jnp.max(diag)))
     mu, singular = spd_solve(A, b)
     x = jnp.sum(J * mu[:, None], axis=0)
     return jnp.where(singular, jnp.zeros_like(x), x), singular
