@@ -258,9 +258,10 @@ def _run(args) -> int:
         why = "--redundant" if args.redundant else "its singular configurations"
         print(f"  {why}: the augmented Lagrangian solve (redundant=True)")
     redundant = extra > 0 or args.redundant or label in _REDUNDANT
+    # (a bool: the rank read above covers what C_q's structure shows, so simulate need not
+    # read it again)
     res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, rtol=args.rtol,
-                         atol=args.atol, max_steps=args.max_steps,
-                         redundant=True if redundant else None)
+                         atol=args.atol, max_steps=args.max_steps, redundant=bool(redundant))
     res.q.block_until_ready()
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot, lam = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot, res.lam))

@@ -46,7 +46,6 @@ from .constraints import as_constraints, degrees_of_freedom
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
-from .solvers._base import reciprocal
 
 __all__ = ["Accelerations", "Dynamics", "DynamicsStatus", "InitialState", "Reactions",
            "Simulation", "consistent_initial_state", "forward_accelerations",
@@ -154,7 +153,7 @@ def _as_dynamics(dyn) -> Dynamics:
 # results at one state
 
 
-def _reached(status):
+def _determined(status):
     """Per item: OK, or REDUNDANT (determined accelerations, minimum-norm multipliers)."""
     return (status == DynamicsStatus.OK) | (status == DynamicsStatus.REDUNDANT)
 
@@ -162,7 +161,7 @@ def _reached(status):
 def _state_summary(status, what) -> str:
     """How many of the ``what`` are OK, and the message of each other status that occurs."""
     status = np.asarray(status).reshape(-1)
-    ok = _reached(status)
+    ok = _determined(status)
     lines = [f"{int(ok.sum())} of {status.size} {what} ok."]
     for s in DynamicsStatus:
         c = int(np.sum(status == s))
@@ -172,7 +171,7 @@ def _state_summary(status, what) -> str:
 
 
 def _ok_property(doc):
-    return property(lambda self: _reached(self.status), doc=doc)
+    return property(lambda self: _determined(self.status), doc=doc)
 
 
 def _summary_of_a_state(self) -> str:
@@ -289,15 +288,13 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
 
 
 def _rank_deficient(J):
-    """Whether J (m, n) has fewer than m independent rows: its m-th singular value, after the
-    rows are scaled to unit max-norm, is at most sqrt(eps) times the largest (rows dependent
-    to rounding, or to what a projected state leaves, count as dependent)."""
+    """Whether J (m, n) has fewer than m independent rows: more rows than coordinates, or the
+    reciprocal condition number of the equilibrated J (:func:`jaxmb.solvers.rcond`) at most
+    sqrt(eps) (rows dependent to rounding, or to what a projected state leaves)."""
     m, n = J.shape
     if m > n:
         return jnp.ones((), bool)
-    Js = J * reciprocal(jnp.max(jnp.abs(J), axis=1))[:, None]
-    s = jnp.linalg.svd(jax.lax.stop_gradient(Js), compute_uv=False)
-    return ~(s[m - 1] > jnp.sqrt(jnp.finfo(J.dtype).eps) * s[0])
+    return ~(solvers.rcond(J) > jnp.sqrt(jnp.finfo(J.dtype).eps))
 
 
 def _is_redundant(dyn, q, t, params, redundant) -> bool:
@@ -503,7 +500,7 @@ class Simulation(NamedTuple):
     @property
     def ok(self):
         """Boolean per time: reached, with determined accelerations."""
-        return _reached(self.status)
+        return _determined(self.status)
 
     @property
     def reached(self):
@@ -526,7 +523,7 @@ class Simulation(NamedTuple):
             lines.append(f"Largest constraint drift max|C|: {np.nanmax(drift):.2e}.")
             return "\n".join(lines)
         t = np.asarray(self.t)
-        ok = _reached(status)
+        ok = _determined(status)
         came = np.asarray(self.reached)
         N = status.size
         lines = [f"{int(came.sum())} of {N} times reached, t from {t[0]:.6g} to "
@@ -557,16 +554,16 @@ class Simulation(NamedTuple):
 _PROJECTION_PASSES = 20
 
 
-def _project_positions(cons, q, t, params, passes, redundant):
-    """q moved onto C(q, t) = 0 by at most ``passes`` Newton steps of least norm: the kernel's
-    Newton passes (:func:`jaxmb.newton._kernel.run_lanes`) with minimum-norm steps through the
-    normal equations (damped for redundant constraints); q is returned as far as they got
-    (the caller checks C there). Its derivative is that of the projection onto the
+def _project_positions(cons, q, t, params, redundant):
+    """q moved onto C(q, t) = 0 by at most ``_PROJECTION_PASSES`` Newton steps of least norm:
+    the kernel's Newton passes (:func:`jaxmb.newton._kernel.run_lanes`) with minimum-norm
+    steps through the normal equations (damped for redundant constraints); q is returned as
+    far as they got (the caller checks C there). Its derivative is that of the projection onto the
     constraints, taken at the result (:func:`_projected`)."""
     solver = solvers.select(cons, q, t, params, "normal", redundant=redundant)
     # without the buffering device: it does not pay for a few passes of one lane, and it
     # made a simulation's program slower to compile (docs/performance.md#speed-devices)
-    opts = Options(max_iter=passes, method="newton", buffered=False)
+    opts = Options(max_iter=_PROJECTION_PASSES, method="newton", buffered=False)
     atol, rtol = resolve_tolerances(q.dtype, None, None)
     q_, t_, p_ = jax.lax.stop_gradient((q, t, params))
     st = run_lanes(cons, solver, opts, init_state(q_[None], opts), t_, p_, atol, rtol,
@@ -613,7 +610,7 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
             return y, jnp.zeros((), jnp.int32)
-        q = _project_positions(cons, q, t, params, _PROJECTION_PASSES, redundant)
+        q = _project_positions(cons, q, t, params, redundant)
         q_dot = _velocity_projection(cons, q, q_dot, t, params, redundant)
         y = jnp.concatenate([q, q_dot])
         scale = 1.0 + jnp.max(jnp.abs(q))
