@@ -14,7 +14,9 @@ from ._status import DynamicsStatus as DynamicsStatus
 from .constraints import Constraints as Constraints
 from .constraints import degrees_of_freedom as degrees_of_freedom
 from .dynamics import Accelerations as Accelerations
+from .dynamics import Dopri5 as Dopri5
 from .dynamics import Dynamics as Dynamics
+from .dynamics import GeneralizedAlpha as GeneralizedAlpha
 from .dynamics import InitialState as InitialState
 from .dynamics import Reactions as Reactions
 from .dynamics import Simulation as Simulation
@@ -40,8 +42,10 @@ __version__ = "0.1.0"
 __all__ = [
     "Accelerations",
     "Constraints",
+    "Dopri5",
     "Dynamics",
     "DynamicsStatus",
+    "GeneralizedAlpha",
     "InitialState",
     "KinematicAnalysis",
     "Reactions",

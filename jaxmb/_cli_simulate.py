@@ -43,7 +43,8 @@ your own file that returns a jaxmb.models.Model with dynamics (mech.to_model(...
 jaxmb.mechanisms.Mechanism whose bodies have mass, or a Model built with a jaxmb.Dynamics and
 q_dot0). The initial state (the model's q0 and q_dot0) is first made consistent with the
 constraints at --t-start (jaxmb.consistent_initial_state); the motion is then integrated by
-Dormand-Prince 5(4) with error control (--rtol, --atol), the state projected back onto the
+Dormand-Prince 5(4), or the implicit generalized-alpha method (--method; stiff models take it
+by default), with error control (--rtol, --atol), the state projected back onto the
 constraints after every step, and reported at --steps equal steps from --t-start to --t-end
 (--steps + 1 samples). The summary gives the times reached, the steps taken, the constraint
 drift, the change of the energy T + V (models built from jaxmb.mechanisms) and the range of
@@ -71,6 +72,8 @@ Examples:
   jaxmb simulate bricard --plot bricard.png              (IFToMM A04: 10 s, redundant joints)
   jaxmb simulate n-four-bar                              (IFToMM A02, through its singular
                                                           configurations: --redundant itself)
+  jaxmb simulate flyball-governor --plot governor.png   (IFToMM A05: stiff; the implicit
+                                                          generalized-alpha method itself)
   jaxmb simulate pendulum --param L=2 --coords theta_bob --plot long.png
   jaxmb simulate my_mechanism.py:build --t-end 5 --csv my.csv
 """
@@ -88,19 +91,24 @@ def _ready_builders():
         "andrews-squeezer": lambda: models.andrews_squeezer(driven=False),
         "bricard": models.bricard,
         "n-four-bar": models.n_four_bar,
+        "flyball-governor": models.flyball_governor,
     }
 
 
 READY_NAMES_DYNAMIC = ("pendulum", "double-pendulum", "slider-crank-dynamics",
                        "slider-crank-driven", "heavy-top", "andrews-squeezer", "bricard",
-                       "n-four-bar")
+                       "n-four-bar", "flyball-governor")
 # the ready models with mass built from jaxmb.mechanisms, which --animate can draw
 ANIMATED_NAMES = ("pendulum", "double-pendulum", "slider-crank-dynamics",
-                  "slider-crank-driven", "heavy-top", "bricard", "n-four-bar")
+                  "slider-crank-driven", "heavy-top", "bricard", "n-four-bar",
+                  "flyball-governor")
 # --t-end when not given: the span of the model's reference problem, else DEFAULT_T_END
-_T_END = {"andrews-squeezer": 0.03, "bricard": 10.0, "n-four-bar": 10.0}
+_T_END = {"andrews-squeezer": 0.03, "bricard": 10.0, "n-four-bar": 10.0,
+          "flyball-governor": 10.0}
 # the ready models that go through singular configurations: the redundant solve by default
 _REDUNDANT = ("n-four-bar",)
+# the stiff ready models: the implicit method by default (--method overrides it)
+_STIFF = ("flyball-governor",)
 DEFAULT_T_END = 2.0
 
 
@@ -144,6 +152,9 @@ def add_parser(sub):
                    help="absolute error tolerance per step (default 1e-10)")
     p.add_argument("--max-steps", type=int_at_least(1), default=100_000, metavar="N",
                    help="most integration steps before giving up (default 100000)")
+    p.add_argument("--method", choices=("dopri5", "generalized-alpha"), default=None,
+                   help="the integrator: dopri5 (explicit, the default) or generalized-alpha "
+                        "(implicit, for stiff models; the default of flyball-governor)")
     p.add_argument("--redundant", action="store_true",
                    help="solve for redundant constraints or through singular configurations "
                         "(augmented Lagrangian accelerations, minimum-norm multipliers); "
@@ -260,8 +271,12 @@ def _run(args) -> int:
     redundant = extra > 0 or args.redundant or label in _REDUNDANT
     # (a bool: the rank read above covers what C_q's structure shows, so simulate need not
     # read it again)
-    res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, rtol=args.rtol,
-                         atol=args.atol, max_steps=args.max_steps, redundant=bool(redundant))
+    method = args.method or ("generalized-alpha" if label in _STIFF else "dopri5")
+    if method != "dopri5":
+        print(f"  method: {method}" + ("" if args.method else " (a stiff model)"))
+    res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, method=method,
+                         rtol=args.rtol, atol=args.atol, max_steps=args.max_steps,
+                         redundant=bool(redundant))
     res.q.block_until_ready()
     wall = time.perf_counter() - t0
     q, q_dot, q_ddot, lam = (np.asarray(a) for a in (res.q, res.q_dot, res.q_ddot, res.lam))

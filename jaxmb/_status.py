@@ -20,6 +20,7 @@ class DynamicsStatus(enum.IntEnum):
     STEP_SIZE_UNDERFLOW = 6
     MAX_STEPS = 7
     PROJECTION_FAILED = 8
+    NEWTON_FAILED = 9
 
     @property
     def message(self) -> str:
@@ -52,8 +53,13 @@ _MESSAGES = {
         "reached, or loosen rtol."),
     DynamicsStatus.MAX_STEPS: (
         "max_steps steps were not enough to reach the last time: raise max_steps, loosen "
-        "rtol, or split the run."),
+        "rtol, or split the run; a stiff model (stiff springs or dampers, where an explicit "
+        "method takes tiny steps however loose rtol is) needs method='generalized-alpha'."),
     DynamicsStatus.PROJECTION_FAILED: (
         "projecting the state back onto C = 0 did not converge: the mechanism is near a "
         "singular configuration, or the step left the constraints too far (tighten rtol)."),
+    DynamicsStatus.NEWTON_FAILED: (
+        "the implicit method's Newton iterations did not converge however small the step: "
+        "the Jacobian of the equations of motion is singular there (a singular configuration, "
+        "redundant constraints, a coordinate without mass), or a force is not smooth."),
 }

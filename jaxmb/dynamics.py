@@ -29,7 +29,7 @@ import numpy as np
 
 from . import solvers
 from ._compile import kernel
-from ._integrate import integrate
+from ._integrate import Dopri5, GeneralizedAlpha, System, integrate, method_of
 from ._status import DynamicsStatus
 from ._validation import (
     batch_of_coordinates,
@@ -47,9 +47,9 @@ from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
 
-__all__ = ["Accelerations", "Dynamics", "DynamicsStatus", "InitialState", "Reactions",
-           "Simulation", "consistent_initial_state", "forward_accelerations",
-           "inverse_dynamics", "simulate", "simulate_batch"]
+__all__ = ["Accelerations", "Dopri5", "Dynamics", "DynamicsStatus", "GeneralizedAlpha",
+           "InitialState", "Reactions", "Simulation", "consistent_initial_state",
+           "forward_accelerations", "inverse_dynamics", "simulate", "simulate_batch"]
 
 
 def _arity(fn, what, counts):
@@ -605,6 +605,14 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         bad = (status != DynamicsStatus.OK) & (status != DynamicsStatus.REDUNDANT)
         return jnp.concatenate([q_dot, q_ddot]), jnp.where(bad, status, 0)
 
+    def residual(t, q, q_dot, q_ddot, lam):
+        M = dyn.M(q, params)
+        J = cons.C_q(q, t, params).astype(q.dtype)
+        r = jnp.concatenate([M @ q_ddot + J.T @ lam - dyn.Q(q, q_dot, t, params),
+                             cons(q, t, params).astype(q.dtype)])
+        return r, jnp.where(jnp.all(jnp.isfinite(r)), 0, DynamicsStatus.NONFINITE).astype(
+            jnp.int32)
+
     def project(t, y):
         q, q_dot = split(y)
         m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
@@ -629,8 +637,9 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
-    out = integrate(f, project, output, jnp.concatenate([q0, q_dot0]), times, rtol, atol,
-                    max_steps)
+    m = jax.eval_shape(lambda x: cons(x, times[0], params), q0).shape[0]
+    out = integrate(mode.method, System(f, n, m, residual), project, output,
+                    jnp.concatenate([q0, q_dot0]), times, rtol, atol, max_steps)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
     failure = out.status
     reached = out.reached
@@ -706,10 +715,16 @@ class _Mode(NamedTuple):
     """The static options of a simulation kernel."""
 
     redundant: bool  # the saddle system by augmented Lagrangian iterations (minimum-norm lam)
+    method: Any  # a Dopri5 or a GeneralizedAlpha
 
 
-def _mode(redundant) -> _Mode:
-    return _Mode(bool(redundant))
+def _mode(redundant, method) -> _Mode:
+    method = method_of(method)
+    if redundant and isinstance(method, GeneralizedAlpha):
+        raise ValueError("method='generalized-alpha' needs independent constraints (its "
+                         "Newton iterations solve for every multiplier); redundant "
+                         "constraints run with method='dopri5' and redundant=True")
+    return _Mode(bool(redundant), method)
 
 
 @kernel(static_argnames=("dyn", "mode"))
@@ -733,24 +748,33 @@ def _check(dyn, q0, q_dot0, times, rtol, atol, max_steps):
     return dyn, q0, q_dot0, times.astype(q0.dtype), positive_int(max_steps, "max_steps")
 
 
-def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-8,
-             atol: float = 1e-10, max_steps: int = 100_000, redundant=None) -> Simulation:
+def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, method="dopri5",
+             rtol: float = 1e-8, atol: float = 1e-10, max_steps: int = 100_000,
+             redundant=None) -> Simulation:
     """Integrate the motion from (q0, q_dot0) at ``times[0]`` and return it at ``times``.
 
-    The accelerations at every stage come from the saddle-point system (index 1), the
-    integrator is the Dormand-Prince 5(4) pair with error control and dense output (as
-    Hairer's DOPRI5), and after every accepted step q is projected back onto C = 0 and q_dot
-    onto C_dot = 0 (minimum-norm corrections), so the constraint drift stays at rounding
-    level however long the run. The initial state is projected the same way first (give a
-    consistent one, e.g. from :func:`consistent_initial_state`, to start where you mean to).
+    With ``method="dopri5"`` (the default) the accelerations at every stage come from the
+    saddle-point system (index 1) and the integrator is the Dormand-Prince 5(4) pair with
+    error control and dense output (as Hairer's DOPRI5); after every accepted step q is
+    projected back onto C = 0 and q_dot onto C_dot = 0 (minimum-norm corrections), so the
+    constraint drift stays at rounding level however long the run. With
+    ``method="generalized-alpha"`` (:class:`GeneralizedAlpha`) the equations of motion and C
+    = 0 are solved together at each step by Newton's method (index 3), with error control
+    on q: an implicit, second-order method whose steps are not limited by stiff springs and
+    dampers (an explicit method's are), for stiff models; its outputs are projected the same
+    way. The initial state is projected first (give a consistent one, e.g. from
+    :func:`consistent_initial_state`, to start where you mean to).
 
     Args:
       dyn: a :class:`Dynamics`.
       q0, q_dot0: the initial state, shape (n,) each; their dtype sets the precision.
       times: increasing output times, shape (N,); the run starts at ``times[0]``.
       params: as for the dynamics' functions.
+      method: ``"dopri5"`` or ``"generalized-alpha"``, or a :class:`Dopri5` or
+        :class:`GeneralizedAlpha` instance (``GeneralizedAlpha(rho_inf=0.8)`` for more
+        numerical damping); an unknown name raises a ``ValueError`` that lists the known ones.
       rtol, atol: the step error tolerances, relative and absolute, per component of (q,
-        q_dot).
+        q_dot) (of q, for generalized-alpha).
       max_steps: the most steps (accepted or not) before giving up (status MAX_STEPS).
       redundant: solve the saddle system by augmented Lagrangian iterations, for
         redundant constraints (C_q rank deficient everywhere, as in Bricard's mechanism) or
@@ -781,9 +805,10 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, rtol: float = 1e-
     number); forward mode (``jax.jvp``, ``jax.jacfwd``) of ``simulate`` itself is not
     available.
     """
+    method = method_of(method)
     dyn, q0, q_dot0, times, max_steps = _check(dyn, q0, q_dot0, times, rtol, atol, max_steps)
     redundant = _is_redundant(dyn, q0, times[0], params, redundant)
-    return _simulate_jit(dyn, _mode(redundant), q0, q_dot0, times, params, rtol, atol,
+    return _simulate_jit(dyn, _mode(redundant, method), q0, q_dot0, times, params, rtol, atol,
                          max_steps)
 
 
@@ -805,8 +830,8 @@ def _batch_jit(dyn, mode, q0s, q_dot0s, times, params, rtol, atol, max_steps,
 
 
 def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
-                   batch_params: bool = False, devices=None, rtol: float = 1e-8,
-                   atol: float = 1e-10, max_steps: int = 100_000,
+                   batch_params: bool = False, devices=None, method="dopri5",
+                   rtol: float = 1e-8, atol: float = 1e-10, max_steps: int = 100_000,
                    redundant=None) -> Simulation:
     """:func:`simulate` of many trajectories at once, optionally over several devices.
 
@@ -823,7 +848,8 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
       :class:`Simulation` whose fields have the batch as their leading axis. Each trajectory
       has its own steps and statuses: a NaN parameter set fails alone.
 
-    ``dyn``, ``rtol``, ``atol``, ``max_steps`` and ``redundant`` are those of :func:`simulate`.
+    ``dyn``, ``method``, ``rtol``, ``atol``, ``max_steps`` and ``redundant`` are those of
+    :func:`simulate`.
 
     Example::
 
@@ -836,6 +862,7 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
         sims.q.shape, sims.ok.all()    # (3, 6, 3), True
     """
     dyn = _as_dynamics(dyn)
+    method = method_of(method)
     mesh, _ = resolve_devices(devices, q0s)
     q0s = jnp.asarray(batch_of_coordinates(q0s))
     q_dot0s = jnp.asarray(batch_of_coordinates(q_dot0s, "q_dot0s")).astype(q0s.dtype)
@@ -848,7 +875,7 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
                                        rtol, atol, max_steps)
     params_axis = batch_params_axis(params, B, batch_params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params) if batch_params and B else params
-    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False)
+    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False, method)
     args = (rtol, atol, max_steps, params_axis)
     if mesh is None or B == 0:
         return _batch_jit(dyn, mode, q0s, q_dot0s, times, params, *args)

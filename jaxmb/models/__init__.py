@@ -22,6 +22,7 @@ from ._dynamic import heavy_top_precession as heavy_top_precession
 from ._dynamic import pendulum as pendulum
 from ._dynamic import slider_crank_dynamics as slider_crank_dynamics
 from ._iftomm import bricard as bricard
+from ._iftomm import flyball_governor as flyball_governor
 from ._iftomm import n_four_bar as n_four_bar
 from ._iftomm import n_four_bar_reference as n_four_bar_reference
 from ._model import Model as Model
@@ -41,6 +42,7 @@ __all__ = [
     "bricard",
     "closed_chain",
     "double_pendulum",
+    "flyball_governor",
     "four_bar",
     "four_bar_built",
     "four_bar_closed_form",

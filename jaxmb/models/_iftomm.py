@@ -8,10 +8,11 @@ import functools
 
 import numpy as np
 
+from .. import rotations as rot
 from ..mechanisms import Mechanism, param, planar, spatial
 from ._model import Model
 
-__all__ = ["bricard", "n_four_bar", "n_four_bar_reference"]
+__all__ = ["bricard", "flyball_governor", "n_four_bar", "n_four_bar_reference"]
 
 # Bricard's mechanism: the six joint points and axes (global, at the initial configuration,
 # for unit rods) and the axis each rod lies along
@@ -98,11 +99,80 @@ def n_four_bar_reference(t, windows: int = 2, length: float = 1.0, mass: float =
     return sol.y[0], sol.y[1]
 
 
+# the flyball governor's dimensions (IFToMM A05): shaft and arms 1 m rods of 0.01 m square
+# section and density 3000 kg/m^3, the slider a 0.1 m cube, a 5 kg ball at each arm's end, the
+# arms hinged at the shaft's top 0.05 m either side of it, the springs attached 0.05 m either
+# side of the slider's centre and at the arms' middles
+_ROD_MASS = 3000.0 * 1.0 * 0.01 * 0.01
+_ROD_ACROSS = _ROD_MASS * (0.5 ** 2 + 0.005 ** 2) / 3  # about the rod's middle
+_ROD_ALONG = _ROD_MASS * 2 * 0.005 ** 2 / 3
+_SLIDER_MASS = 3000.0 * 0.1 ** 3
+_SLIDER_INERTIA = _SLIDER_MASS * 2 * 0.05 ** 2 / 3
+_HINGE = 0.05
+
+
+def _arm(ball: float):
+    """An arm with its ball: mass, the centre of mass's distance from the rod's middle along
+    the rod, and the moments of inertia about the centre of mass (across, along)."""
+    mass = _ROD_MASS + ball
+    d = ball * 0.5 / mass
+    across = _ROD_ACROSS + _ROD_MASS * d * d + ball * (0.5 - d) ** 2
+    return mass, d, across, _ROD_ALONG
+
+
+def flyball_governor(stiffness: float = 8e5, damping: float = 4e4, ball: float = 5.0,
+                     spin: float = 2 * np.pi, slider: float = 0.5,
+                     gravity: float = 9.81) -> Model:
+    """The stiff flyball governor, IFToMM benchmark A05: a vertical shaft (1 m, pinned to the
+    ground at its foot, turning freely about z), a slider on it, and two arms (1 m rods with a
+    ``ball`` of 5 kg at each end) hinged to the shaft's top, 0.05 m either side of it; in place
+    of the coupler rods, two spring-dampers (``stiffness`` 8e5 N/m, ``damping`` 4e4 N s/m,
+    rest length 0.5 m) join the slider, 0.05 m either side of its centre, to the arms'
+    middles. Gravity along -z.
+
+    It starts with the slider at height ``slider`` (the benchmark's s = 0.5 m), the arms 30
+    degrees below the horizontal (where the springs are at their rest length), everything
+    turning with the shaft at ``spin`` rad/s. The spring-dampers make it stiff: their damping
+    gives an eigenvalue near -2e4 1/s, which holds an explicit method to steps of about
+    1e-4 s while the motion itself is slow (``method="generalized-alpha"`` in
+    :func:`jaxmb.simulate` is the integrator for it). The benchmark runs 10 s and follows s,
+    the slider's height (coordinate ``z_slider``).
+
+    Bodies ``shaft``, ``slider``, ``arm1`` and ``arm2`` (spatial, each at its centre of mass; an
+    arm's includes its ball), 28 coordinates, 24 equations, 4 degrees of freedom.
+    """
+    arm_mass, d, across, along = _arm(float(ball))
+    W = float(spin)
+    # the arms' directions from their hinges, 30 degrees below the horizontal
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    centres = [np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, float(slider)])]
+    frames = [np.eye(3), np.eye(3)]
+    for side in (1.0, -1.0):
+        u = np.array([side * c, 0.0, -s])
+        centres.append(np.array([side * _HINGE, 0.0, 1.0]) + (0.5 + d) * u)
+        angle = side * 2 * np.pi / 3  # the arm's z axis turned from up onto u, about y
+        frames.append(np.array([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0],
+                                [-np.sin(angle), 0.0, np.cos(angle)]]))
+    omega = np.array([0.0, 0.0, W])
+    q0, q_dot0 = [], []
+    for r, A in zip(centres, frames, strict=True):
+        p = np.asarray(rot.matrix_to_euler_parameters(A), np.float64)
+        q0.append(np.concatenate([r, p]))
+        q_dot0.append(np.concatenate([np.cross(omega, r),
+                                      np.asarray(rot.euler_parameter_rates(p, omega))]))
+    params = {"k": float(stiffness), "c": float(damping), "l0": 0.5, "g": float(gravity)}
+    return _mechanism(("flyball_governor", float(ball))).to_model(
+        params, np.concatenate(q0), "stiff flyball governor (IFToMM A05): shaft, slider, two "
+        "arms with balls, two spring-dampers", np.concatenate(q_dot0))
+
+
 @functools.cache
 def _mechanism(name) -> Mechanism:
     """The mechanism of one ready model, built once: its geometry and masses are params."""
     if isinstance(name, tuple) and name[0] == "n_four_bar":
         return _n_four_bar_mechanism(name[1])
+    if isinstance(name, tuple) and name[0] == "flyball_governor":
+        return _flyball_governor_mechanism(name[1])
     if name != "bricard":
         raise KeyError(name)
     mech = Mechanism("spatial", name="bricard", gravity=(0.0, -param("g"), 0.0))
@@ -143,4 +213,24 @@ def _n_four_bar_mechanism(N: int) -> Mechanism:
     for k, coupler in enumerate(couplers):
         mech.add(planar.revolute(cranks[k], coupler, (L / 2, 0.0), (-L / 2, 0.0)),
                  planar.revolute(cranks[k + 1], coupler, (L / 2, 0.0), (L / 2, 0.0)))
+    return mech
+
+
+def _flyball_governor_mechanism(ball: float) -> Mechanism:
+    mech = Mechanism("spatial", name="flyball_governor", gravity=(0.0, 0.0, -param("g")))
+    arm_mass, d, across, along = _arm(ball)
+    shaft = mech.add_body("shaft", z=0.5, mass=_ROD_MASS,
+                          inertia=(_ROD_ACROSS, _ROD_ACROSS, _ROD_ALONG))
+    slider = mech.add_body("slider", z=0.5, mass=_SLIDER_MASS, inertia=(_SLIDER_INERTIA,) * 3)
+    mech.add(spatial.revolute(mech.ground, shaft, (0.0, 0.0, 0.0), (0.0, 0.0, -0.5),
+                              (0.0, 0.0, 1.0)),
+             spatial.translational(shaft, slider, axis_i=(0.0, 0.0, 1.0)))
+    for k, side in enumerate((1.0, -1.0)):
+        arm = mech.add_body(f"arm{k + 1}", x=side * 0.9, z=0.5, mass=arm_mass,
+                            inertia=(across, across, along))
+        mech.add(spatial.revolute(shaft, arm, (side * _HINGE, 0.0, 0.5), (0.0, 0.0, -0.5 - d),
+                                  (0.0, 1.0, 0.0)),
+                 spatial.spring_damper(slider, arm, (side * _HINGE, 0.0, 0.0), (0.0, 0.0, -d),
+                                       stiffness=param("k"), damping=param("c"),
+                                       length=param("l0")))
     return mech
