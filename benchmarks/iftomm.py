@@ -12,20 +12,28 @@ tolerances (rtol 1e-8, atol 1e-10), float64:
   A03  Andrews' mechanism       jaxmb.models.andrews_squeezer(driven=False); 0.05 s.
   A04  Bricard's mechanism      jaxmb.models.bricard(): five rods, one redundant constraint;
                                 10 s; redundant=True.
-  A05  flyball governor         not yet a ready model.
+  A05  flyball governor         jaxmb.models.flyball_governor(): stiff spring-dampers in place
+                                of the coupler rods; 10 s; rtol = atol = 1e-6 (see below), by
+                                method="generalized-alpha" and by dopri5, one row each.
 
 Per problem: accepted and rejected steps; the compile time (the first call's wall time minus
 a warm one's); the warm wall time (median of three calls, each ended by block_until_ready);
 the energy balance, max |E(t) - E(0) - W(t)| over the outputs, with E = T + V and W the work
-of the driving torque (A03: tau (beta - beta0); no other problem has a driver or a damper);
+of the driving torque (A03: tau (beta - beta0)) and of the dampers (A05: the integral of c
+(dl/dt)^2 by Simpson's rule over 1001 outputs, which A05 takes for it); no other problem has
+a driver or a damper;
 the constraint drift max|C|; and the error against a reference:
   A01  the exact solution, sin(theta / 2) = k sn(K(k) - t sqrt(g / L), k), k = sin(theta0 / 2)
        (scipy.special.ellipj): the largest distance of the bob from it;
   A02  the exact one-degree-of-freedom motion (jaxmb.models.n_four_bar_reference): of B0;
   A03  the published solution of the Test Set for IVP Solvers at t = 0.03 s: the largest
        error of the seven angles;
-  A04  jaxmb itself at rtol 1e-11, atol 1e-13 (no other method yet): of the point P3, the far
-       end of rod 3.
+  A04  jaxmb itself at rtol 1e-11, atol 1e-13 (generalized-alpha does not take redundant
+       constraints): of the point P3, the far end of rod 3;
+  A05  dopri5 at rtol 1e-10, atol 1e-10 (the other method for the generalized-alpha row,
+       itself for the dopri5 row): of s, the slider's height.
+A05 runs at rtol = atol = 1e-6: at the default 1e-8 a second-order method needs about as many
+steps as dopri5, whose steps the dampers' stiffness bounds at any tolerance.
 OpenSim's published wall times (Intel i5-4570, OpenSim 3.2, their own tolerances: see the
 specifications in github.com/RehabEngGroup/MBSbenchmarksInOpenSim) stand beside them.
 
@@ -59,8 +67,10 @@ import jaxmb
 from jaxmb import models
 from jaxmb.mechanisms import spatial
 
-name = sys.argv[1]
+name, method = sys.argv[1], sys.argv[2]
 redundant = None
+tol = dict(rtol=1e-8, atol=1e-10)
+outputs = 101
 if name == "A01":
     m, T = models.pendulum(), 10.0
 elif name == "A02":
@@ -69,12 +79,15 @@ elif name == "A03":
     m, T = models.andrews_squeezer(driven=False), 0.05
 elif name == "A04":
     m, T, redundant = models.bricard(), 10.0, True
-times = np.linspace(0.0, T, 101)
+elif name == "A05":
+    m, T, tol, outputs = models.flyball_governor(), 10.0, dict(rtol=1e-6, atol=1e-6), 1001
+times = np.linspace(0.0, T, outputs)
 
-def run(rtol=1e-8, atol=1e-10):
+def run(rtol=tol["rtol"], atol=tol["atol"], method=method):
     t0 = time.perf_counter()
     sim = jax.block_until_ready(jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params,
-                                               rtol=rtol, atol=atol, redundant=redundant))
+                                               method=method, rtol=rtol, atol=atol,
+                                               redundant=redundant))
     return time.perf_counter() - t0, sim
 
 first, sim = run()
@@ -96,6 +109,25 @@ def energy(qk, vk):
             - p["mom"] * (qk[0] - m.q0[0]))
 
 E = np.asarray(jax.vmap(energy)(jnp.asarray(q), jnp.asarray(q_dot)))
+if name == "A05":  # plus the work the dampers took out
+    from scipy.integrate import cumulative_simpson
+    sl = m.coordinate_names.index("x_slider")
+
+    def damper_power(qk, vk):
+        total = 0.0
+        for k, side in ((1, 1.0), (2, -1.0)):
+            a = m.coordinate_names.index(f"x_arm{k}")
+            d = 5.0 * 0.5 / 5.3
+            def length(x):
+                arm = spatial.point(x[a:a + 7], jnp.array([0.0, 0.0, -d]))
+                slider = spatial.point(x[sl:sl + 7], jnp.array([side * 0.05, 0.0, 0.0]))
+                return jnp.linalg.norm(arm - slider)
+            rate = jax.jvp(length, (qk,), (vk,))[1]
+            total = total + m.params["c"] * rate ** 2
+        return total
+
+    P = np.asarray(jax.vmap(damper_power)(jnp.asarray(q), jnp.asarray(q_dot)))
+    E = E + np.concatenate([[0.0], cumulative_simpson(P, x=times)])
 balance = float(np.nanmax(np.abs(E - E[0])))
 if name == "A01":
     from scipy.special import ellipj, ellipk
@@ -113,6 +145,10 @@ elif name == "A03":
     t_ref, q_ref, _ = models.andrews_squeezer_reference()
     k = int(np.argmin(np.abs(times - t_ref)))
     error = float(np.max(np.abs(q[k] - q_ref)))
+elif name == "A05":
+    _, tight = run(1e-10, 1e-10, "dopri5")
+    iz = m.coordinate_names.index("z_slider")
+    error = float(np.nanmax(np.abs(q[:, iz] - np.asarray(tight.q)[:, iz])))
 else:
     _, tight = run(1e-11, 1e-13)
     def p3(qs):
@@ -128,9 +164,10 @@ print(json.dumps(dict(n=n, m=mm, T=T, reached=reached, steps=int(sim.steps),
 """
 
 
-def _child(name):
+def _child(name, method="dopri5"):
     env = dict(os.environ, JAXMB_NO_CACHE="1")
-    out = subprocess.run([sys.executable, "-c", _CHILD, name], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", _CHILD, name, method], capture_output=True,
+                         text=True,
                          env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"{name} failed:\n{out.stderr[-3000:]}")
@@ -138,20 +175,19 @@ def _child(name):
 
 
 def _table(rows, device):
-    lines = [f"Device: {device}. jaxmb dopri5, rtol 1e-8, atol 1e-10, float64, 101 outputs; "
-             f"OpenSim 3.2 on an Intel i5-4570 as published.", "",
+    lines = [f"Device: {device}. jaxmb dopri5, rtol 1e-8, atol 1e-10, float64, 101 outputs "
+             f"(A05: rtol = atol = 1e-6, 1001 outputs, by each method); OpenSim 3.2 on an "
+             f"Intel i5-4570 as published.", "",
              "| problem | n, m | span | steps (rejected) | compile | warm | OpenSim | "
              "energy balance | error vs reference | max\\|C\\| |",
              "| --- | --- | --: | --: | --: | --: | --: | --: | --: | --: |"]
-    for key, r in rows.items():
-        if r is None:
-            lines.append(f"| {key} {NAMES[key]} | — | — | not yet a ready model | — | — | "
-                         f"{OPENSIM_S[key]} s | — | — | — |")
-            continue
+    for label, r in rows.items():
+        key, _, method = label.partition(" ")
         stopped = "" if r["reached"] else " (stopped early)"
-        self_ref = " (self)" if key == "A04" else ""
+        self_ref = " (self)" if key == "A04" or label == "A05 dopri5" else ""
+        name = NAMES[key] + (f", {method}" if method else "")
         lines.append(
-            f"| {key} {NAMES[key]} | {r['n']}, {r['m']} | {r['T']:g} s | {r['steps']}{stopped} "
+            f"| {key} {name} | {r['n']}, {r['m']} | {r['T']:g} s | {r['steps']}{stopped} "
             f"({r['rejected']}) | {r['compile']:.1f} s | {r['warm'] * 1e3:.0f} ms | "
             f"{OPENSIM_S[key]} s | {r['balance']:.1e} J | {r['error']:.1e}{self_ref} | "
             f"{r['drift']:.1e} |")
@@ -169,8 +205,10 @@ def main():
     device = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (CPU)"
     rows = {}
     for key in args.problems:
-        rows[key] = None if key == "A05" else _child(key)
-        print(key, rows[key], flush=True)
+        for method in ("generalized-alpha", "dopri5") if key == "A05" else ("dopri5",):
+            label = f"{key} {method}" if key == "A05" else key
+            rows[label] = _child(key, method)
+            print(label, rows[label], flush=True)
     text = _table(rows, device)
     print(text)
     out = Path(args.out)

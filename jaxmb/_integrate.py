@@ -198,7 +198,7 @@ class GeneralizedAlpha:
     smaller."""
 
     rho_inf: float = 0.9
-    max_iterations: int = 8
+    max_iterations: int = 10
 
     name: ClassVar[str] = "generalized-alpha"
     order: ClassVar[int] = 2
@@ -274,23 +274,30 @@ class GeneralizedAlpha:
         scale_v = atol + rtol * jnp.abs(v)
         kappa = 0.01
 
+        # simplified Newton: the Jacobian at the predictor, factored once per step
+        x0 = jnp.concatenate([qdd, lam])
+        J, (r0, code0) = jax.jacfwd(residual, has_aux=True)(x0)
+        lu = jax.scipy.linalg.lu_factor(J)
+
         def body(c):
-            x, i, _, _ = c
-            J, (r, code) = jax.jacfwd(residual, has_aux=True)(x)
-            dx = jnp.linalg.solve(J, -r)
+            x, r, code, i, _, prev = c
+            dx = jax.scipy.linalg.lu_solve(lu, -r)
             step_norm = jax.lax.stop_gradient(jnp.maximum(
                 _rms(beta_ * h * h * dx[:n] / scale_q), _rms(gamma_ * h * dx[:n] / scale_v)))
-            ok = (code == _OK) & jnp.isfinite(step_norm)
+            ok = (code == _OK) & jnp.isfinite(step_norm) & (step_norm < prev)
             x = jnp.where(ok, x + dx, x)
-            return x, i + 1, jnp.where(ok, step_norm, jnp.inf), code
+            r, code_new = residual(x)[1]
+            code = jnp.where(ok, code_new, jnp.where(code == _OK, DynamicsStatus.NEWTON_FAILED,
+                                                     code))
+            return x, r, code, i + 1, jnp.where(ok, step_norm, jnp.inf), step_norm
 
         def cond(c):
-            _, i, step_norm, code = c
+            _, _, code, i, step_norm, _ = c
             return (i < self.max_iterations) & (step_norm > kappa) & (code == _OK)
 
-        x, _, step_norm, code = jax.lax.while_loop(
-            cond, body, (jnp.concatenate([qdd, lam]), jnp.zeros((), jnp.int32),
-                         jnp.asarray(jnp.inf, dtype), jnp.zeros((), jnp.int32)))
+        inf = jnp.asarray(jnp.inf, dtype)
+        x, _, code, _, step_norm, _ = jax.lax.while_loop(
+            cond, body, (x0, r0, code0, jnp.zeros((), jnp.int32), inf, inf))
         code = jnp.where(code != _OK, code,
                          jnp.where(step_norm <= kappa, _OK, DynamicsStatus.NEWTON_FAILED))
         qdd1, lam1 = x[:n], x[n:]
