@@ -24,9 +24,9 @@ HALF_PERIOD = float(2 * np.sqrt(L / G) * ellipk(np.sin(np.pi / 4) ** 2))
 PENDULUM_STEPS = "20"  # all pendulum runs use 21 samples, so they share one compilation
 # the ready models of `jaxmb simulate` (docs/cli.md), and those it can animate
 READY = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
-         "heavy-top", "andrews-squeezer", "bricard", "n-four-bar")
+         "heavy-top", "andrews-squeezer", "bricard", "n-four-bar", "flyball-governor")
 ANIMATED = ("pendulum", "double-pendulum", "slider-crank-dynamics", "slider-crank-driven",
-            "heavy-top", "bricard", "n-four-bar")
+            "heavy-top", "bricard", "n-four-bar", "flyball-governor")
 
 
 def read_csv(path):
@@ -250,3 +250,13 @@ def test_help_lists_the_ready_models(capsys):
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert "simulate" in capsys.readouterr().out
+
+
+def test_method_option_runs_the_implicit_integrator(capsys):
+    assert cli.main(["simulate", "pendulum", "--steps", PENDULUM_STEPS, "--t-end", "1",
+                     "--method", "generalized-alpha", "--rtol", "1e-6", "--atol", "1e-6"]) == 0
+    out = capsys.readouterr().out
+    assert "method: generalized-alpha" in out and "21 of 21 times reached" in out
+    with pytest.raises(SystemExit):
+        cli.main(["simulate", "pendulum", "--method", "rk4"])
+    assert "invalid choice: 'rk4'" in capsys.readouterr().err

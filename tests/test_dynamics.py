@@ -477,6 +477,7 @@ def test_a_run_that_cannot_finish_says_why():
     assert status[0] == DynamicsStatus.OK and status[-1] == DynamicsStatus.MAX_STEPS
     assert np.isnan(np.asarray(short.q[-1])).all()
     assert "MAX_STEPS" in short.summary()
+    assert "method='generalized-alpha'" in short.summary()  # the way out for a stiff model
 
 
 def test_edge_times_one_time_a_refused_start_and_a_last_step_onto_the_end():
