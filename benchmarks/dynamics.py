@@ -17,6 +17,13 @@ Peers, all at the same rtol and atol (default 1e-8 and 1e-10):
             with numpy in and out. No projection: its constraint drift grows.
   Radau     the same with method="Radau" and the Jacobian of that right-hand side (jax.jit of
             jax.jacfwd), as a careful user would pass it.
+  diffrax   what a JAX user would otherwise write (skipped, and said so, where diffrax is not
+            installed: pip install diffrax): diffrax.diffeqsolve under jax.jit of jax.vmap
+            over the trajectories, on the same index-1 equations, the saddle-point system
+            [M C_q^T; C_q 0] solved by jnp.linalg.solve from jaxmb's M, Q, C_q and gamma;
+            PIDController at the same rtol and atol, SaveAt at the output times. "diffrax
+            Tsit5" (explicit) runs all B, "diffrax Kvaerno5" (implicit, ESDIRK) the
+            --sample. No projection.
 scipy runs the first --sample trajectories (Radau the first --radau-sample) in a Python loop;
 all rates are per trajectory, so they compare directly.
 
@@ -47,10 +54,11 @@ Sections:
   --stiff      a stiff case: the pendulum with its rod replaced by a spring (stiffness k,
                critically damped: c = 2 sqrt(k m)) between the ground and a bob, gravity along
                -y, no joints (3 coordinates, 0 constraints), released from the horizontal;
-               1 s at rtol 1e-6, atol 1e-8: steps and time of jaxmb.simulate (explicit)
-               against scipy Radau (implicit, with the Jacobian) and DOP853 (explicit), for
-               k = 1e4, 1e6 and 1e8 N/m, with the error of the final q against jaxmb at
-               rtol 1e-11.
+               1 s at rtol 1e-6, atol 1e-8: steps and time of jaxmb.simulate by dopri5
+               (explicit) and by generalized-alpha (implicit) against scipy Radau
+               (implicit, with the Jacobian), DOP853 (explicit) and diffrax Kvaerno5
+               (implicit), for k = 1e4, 1e6 and 1e8 N/m, with the error of the final q
+               against jaxmb dopri5 at rtol 1e-11.
 
 Usage:
   python benchmarks/dynamics.py                    # 1,000 trajectories, scipy on 20 (Radau 5)
@@ -143,6 +151,67 @@ def run_jaxmb(model, q0s, q_dot0s, times, rtol, atol, repeats, compile_run=True)
         sim = call()
         best = min(best, time.perf_counter() - t0)
     return sim, best, max(first - best, 0.0) if compile_run else 0.0
+
+
+def saddle_rhs(model, P=None):
+    """The index-1 right-hand side y' = (q_dot, q_ddot) as a JAX user writes it for an ODE
+    library: the saddle-point system by jnp.linalg.solve."""
+    dyn, P = model.dynamics, model.params if P is None else P
+    cons, n = dyn.constraints, len(model.q0)
+
+    def rhs(t, y, args=None):
+        q, v = y[:n], y[n:]
+        J = cons.C_q(q, t, P)
+        m = J.shape[0]
+        A = jnp.block([[dyn.M(q, P), J.T], [J, jnp.zeros((m, m), y.dtype)]])
+        b = jnp.concatenate([dyn.Q(q, v, t, P), cons.acceleration_rhs(q, v, t, P)])
+        return jnp.concatenate([v, jnp.linalg.solve(A, b)[:n]])
+
+    return rhs
+
+
+def have_diffrax():
+    try:
+        import diffrax  # noqa: F401
+    except ImportError:
+        print("  diffrax is not installed (pip install diffrax): its peers are skipped",
+              flush=True)
+        return False
+    return True
+
+
+def diffrax_solver(model, times, rtol, atol, solver_name, P=None):
+    """jit(vmap(diffeqsolve)) of the trajectories: (ys, accepted steps, rejected, ok)."""
+    import diffrax
+
+    solver = {"Tsit5": diffrax.Tsit5(), "Kvaerno5": diffrax.Kvaerno5()}[solver_name]
+    term = diffrax.ODETerm(saddle_rhs(model, P))
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    ts = jnp.asarray(times)
+
+    @jax.jit
+    def run(y0s):
+        def one(y0):
+            sol = diffrax.diffeqsolve(term, solver, ts[0], ts[-1], None, y0,
+                                      saveat=diffrax.SaveAt(ts=ts),
+                                      stepsize_controller=controller, max_steps=100_000,
+                                      throw=False)
+            return (sol.ys, sol.stats["num_accepted_steps"], sol.stats["num_rejected_steps"],
+                    sol.result == diffrax.RESULTS.successful)
+
+        return jax.vmap(one)(y0s)
+
+    return run
+
+
+def run_diffrax(model, q0s, q_dot0s, times, rtol, atol, solver_name, repeats):
+    """(q, q_dot, best wall time, compile time, accepted steps, rejected, failures)."""
+    run = diffrax_solver(model, times, rtol, atol, solver_name)
+    y0s = jnp.concatenate([jnp.asarray(q0s), jnp.asarray(q_dot0s)], axis=1)
+    out, wall, comp = _timed(lambda: run(y0s), repeats)
+    n = q0s.shape[1]
+    ys, steps, rej, ok = (np.asarray(a) for a in out)
+    return ys[..., :n], ys[..., n:], wall, comp, steps, rej, int((~ok).sum())
 
 
 def scipy_rhs(model):
@@ -255,17 +324,19 @@ def stiff_table(st):
     lines = ["", "Stiff case: a bob on a critically damped spring (no constraints), 1 s from the "
              f"horizontal, rtol {STIFF_RTOL:g}, atol {STIFF_ATOL:g}; err: max |q(1 s) - "
              "q_ref| (jaxmb at rtol 1e-11).", "",
-             "| k (N/m) | jaxmb steps (rej.) | jaxmb ms | jaxmb err | Radau steps (jac) | "
-             "Radau ms | Radau err | DOP853 steps | DOP853 ms | DOP853 err |",
-             "|" + " --- |" * 10]
+             "| k (N/m) | method | steps (rejected) | ms | err |", "|" + " --- |" * 5]
+    names = {"jaxmb": "jaxmb dopri5", "jaxmb GA": "jaxmb generalized-alpha"}
     for r in st["rows"]:
-        j, ra, d = r["jaxmb"], r["Radau"], r["DOP853"]
-        lines.append(f"| {r['k']:.0e} | {j['steps']} ({j['rejected']}) | {1e3 * j['wall_s']:.1f} |"
-                     f" {j['err']:.1e} | {ra['steps']} ({ra['njev']}) | {1e3 * ra['wall_s']:.1f} |"
-                     f" {ra['err']:.1e} | {d['steps']} | {1e3 * d['wall_s']:.1f} | "
-                     f"{d['err']:.1e} |")
-    lines += ["", f"jaxmb compile {st['compile_s']:.1f} s (one for all k: k is a parameter).",
-              "", st["verdict"]]
+        for key, v in r.items():
+            if not isinstance(v, dict):
+                continue
+            rej = v.get("rejected", v.get("njev"))
+            what = "jac" if "njev" in v else "rej."
+            lines.append(f"| {r['k']:.0e} | {names.get(key, key)} | {v['steps']} ({rej} {what}) "
+                         f"| {1e3 * v['wall_s']:.1f} | {v['err']:.1e} |")
+    lines += ["", f"jaxmb compile: dopri5 {st['compile_s']:.1f} s, generalized-alpha "
+              f"{st['compile_ga_s']:.1f} s (one for all k: k is a parameter).", "",
+              st["verdict"]]
     return "\n".join(lines)
 
 
@@ -335,6 +406,22 @@ def bench(args, device):
               f"{steps.mean():.0f}, nfev {nfev.mean():.0f}, njev {njev.mean():.0f}, "
               f"{fails} failed", flush=True)
 
+    if have_diffrax():
+        for solver_name, count in (("Tsit5", B), ("Kvaerno5", S)):
+            name = f"diffrax {solver_name}"
+            print(f"{name} on {count} ...", flush=True)
+            q, qd, wall, comp, steps, rej, fails = run_diffrax(
+                model, q0s[:count], q_dot0s[:count], times, RTOL, ATOL, solver_name,
+                args.repeats)
+            raw[name] = (q[:S], qd[:S])
+            peers[name] = dict(trajectories=count, rtol=RTOL, atol=ATOL, wall_s=wall,
+                               traj_per_s=count / wall, compile_s=comp,
+                               steps_mean=float(steps.mean()), steps_max=int(steps.max()),
+                               rejected_mean=float(rej.mean()),
+                               nfev_mean=float(np.nan), failed=fails)
+            print(f"  {name:>16}: {count / wall:.2f} traj/s, compile {comp:.1f} s, steps "
+                  f"{steps.mean():.0f} ({rej.mean():.0f} rejected), {fails} failed", flush=True)
+
     print(f"reference: DOP853 at rtol {REF_RTOL:g} on {S} ...", flush=True)
     q_ref, _, ref_wall, *_ = run_scipy("DOP853", fun, jac, q0s[:S], q_dot0s[:S], times,
                                        REF_RTOL, REF_ATOL, 1)
@@ -359,6 +446,19 @@ def bench(args, device):
 
     fastest = max(("DOP853", "Radau"), key=lambda p: peers[p]["traj_per_s"])
     target = judge(peers, fastest)
+    if "diffrax Tsit5" in peers:
+        d = peers["diffrax Tsit5"]
+        for name in ("jaxmb", "jaxmb tight"):
+            j = peers[name]
+            if j["err_q"] <= d["err_q"] and j["failed"] == 0:
+                target["diffrax"] = (
+                    f"Against diffrax Tsit5 (the fastest JAX peer; rtol {d['rtol']:g}, max err "
+                    f"q {d['err_q']:.1e}): {name} (max err q {j['err_q']:.1e}) is "
+                    f"{j['traj_per_s'] / d['traj_per_s']:.1f}x per trajectory.")
+                break
+        else:
+            target["diffrax"] = "No jaxmb run is as accurate as diffrax Tsit5."
+        target["line"] += " " + target["diffrax"]
     notes = (f"scipy runs the first {S} trajectories (Radau the first {SR}) in a Python loop; "
              f"jaxmb all {B:,} (its errors over the same first {S}). f evals: scipy's nfev "
              f"(Radau's counts its Newton iterations too; its Jacobians come on top), jaxmb's "
@@ -533,9 +633,10 @@ def stiff(args, device):
     q0, qd0 = (np.asarray(x) for x in jaxmb.consistent_initial_state(
         dyn, q0, qd0, 0.0, model.params)[:2])
 
-    def jx(P, rtol, atol):
+    def jx(P, rtol, atol, method="dopri5"):
         return jax.block_until_ready(jaxmb.simulate(dyn, q0, qd0, times, P, rtol=rtol,
-                                                    atol=atol, max_steps=MAX_STEPS))
+                                                    atol=atol, max_steps=MAX_STEPS,
+                                                    method=method))
 
     def params(k):
         m = model.params["m"]
@@ -544,7 +645,11 @@ def stiff(args, device):
     t0 = time.perf_counter()
     jx(params(STIFF_K[0]), STIFF_RTOL, STIFF_ATOL)
     first = time.perf_counter() - t0
-    rows, comp = [], None
+    t0 = time.perf_counter()
+    jx(params(STIFF_K[0]), STIFF_RTOL, STIFF_ATOL, "generalized-alpha")
+    first_ga = time.perf_counter() - t0
+    diffrax = have_diffrax()
+    rows, comp, comp_ga = [], None, None
     for k in STIFF_K:
         P = params(k)
         ref = np.asarray(jx(P, 1e-11, 1e-13).q[-1])
@@ -558,6 +663,24 @@ def stiff(args, device):
             steps=int(sim.steps), rejected=int(sim.rejected), wall_s=best,
             err=float(np.max(np.abs(np.asarray(sim.q[-1]) - ref))),
             ok=bool(np.all(np.asarray(sim.status) == 0))))
+        best = np.inf
+        for _ in range(max(args.repeats, 3)):
+            t0 = time.perf_counter()
+            sim = jx(P, STIFF_RTOL, STIFF_ATOL, "generalized-alpha")
+            best = min(best, time.perf_counter() - t0)
+        comp_ga = max(first_ga - best, 0.0) if comp_ga is None else comp_ga
+        row["jaxmb GA"] = dict(
+            steps=int(sim.steps), rejected=int(sim.rejected), wall_s=best,
+            err=float(np.max(np.abs(np.asarray(sim.q[-1]) - ref))),
+            ok=bool(np.all(np.asarray(sim.status) == 0)))
+        if diffrax:
+            run = diffrax_solver(model, times, STIFF_RTOL, STIFF_ATOL, "Kvaerno5", P)
+            y0 = jnp.concatenate([jnp.asarray(q0), jnp.asarray(qd0)])[None]
+            out, wall, comp_d = _timed(lambda run=run, y0=y0: run(y0), max(args.repeats, 3))
+            row["diffrax Kvaerno5"] = dict(
+                steps=int(out[1][0]), rejected=int(out[2][0]), wall_s=wall, compile_s=comp_d,
+                err=float(np.max(np.abs(np.asarray(out[0][0, -1, :3]) - ref))),
+                ok=bool(out[3][0]))
         m_k = spring_model_rhs(dyn, P)
         for name, base in (("Radau", Radau), ("DOP853", DOP853)):
             cls = counting(base)
@@ -573,17 +696,21 @@ def stiff(args, device):
                              wall_s=best, err=float(np.max(np.abs(sol.y[:3, -1] - ref))),
                              ok=sol.status == 0)
         rows.append(row)
-        print(f"  k {k:.0e}: jaxmb {row['jaxmb']['steps']} steps {1e3 * row['jaxmb']['wall_s']:.1f}"
-              f" ms; Radau {row['Radau']['steps']} steps {1e3 * row['Radau']['wall_s']:.1f} ms; "
-              f"DOP853 {row['DOP853']['steps']} steps {1e3 * row['DOP853']['wall_s']:.1f} ms",
-              flush=True)
+        print("  k " + f"{k:.0e}: " + "; ".join(
+            f"{name} {row[name]['steps']} steps {1e3 * row[name]['wall_s']:.1f} ms err "
+            f"{row[name]['err']:.1e}" for name in row if isinstance(row[name], dict)),
+            flush=True)
     parts = [f"k {r['k']:.0e}: {r['jaxmb']['steps'] / r['Radau']['steps']:.1f}x Radau's "
              f"steps, {r['Radau']['wall_s'] / r['jaxmb']['wall_s']:.1f}x faster"
              for r in rows]
-    verdict = ("jaxmb's explicit steps grow about as sqrt(k) (the step is held at the "
+    verdict = ("jaxmb dopri5's explicit steps grow about as sqrt(k) (the step is held at the "
                "stability limit of the radial mode), Radau's far less: "
-               + "; ".join(parts) + " (Radau's time is mostly scipy's per-step work in Python).")
-    return dict(rows=rows, compile_s=comp, rtol=STIFF_RTOL,
+               + "; ".join(parts) + " (Radau's time is mostly scipy's per-step work in Python)."
+               " jaxmb generalized-alpha: " + "; ".join(
+                   f"k {r['k']:.0e}: {r['jaxmb GA']['steps']} steps, "
+                   f"{r['jaxmb']['wall_s'] / r['jaxmb GA']['wall_s']:.1f}x faster than dopri5"
+                   for r in rows) + ".")
+    return dict(rows=rows, compile_s=comp, compile_ga_s=comp_ga, rtol=STIFF_RTOL,
                 atol=STIFF_ATOL, device=device, verdict=verdict)
 
 

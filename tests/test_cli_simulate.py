@@ -141,7 +141,8 @@ def test_ready_models_with_mass_and_their_mechanisms():
              "slider-crank-driven": models.slider_crank_dynamics(driven=True),
              "heavy-top": models.heavy_top(),
              "andrews-squeezer": models.andrews_squeezer(driven=False),
-             "bricard": models.bricard(), "n-four-bar": models.n_four_bar()}
+             "bricard": models.bricard(), "n-four-bar": models.n_four_bar(),
+             "flyball-governor": models.flyball_governor()}
     assert set(ready) == set(READY)
     for name, model in ready.items():
         assert model.dynamics is not None and model.q_dot0 is not None, name
