@@ -99,10 +99,14 @@ def test_generalized_alpha_in_simulate_batch_and_under_grad():
                                  batch_params=True, method=method, rtol=1e-7, atol=1e-7)
     status = np.asarray(batch.status)
     assert status[1, 0] == DynamicsStatus.NONFINITE and (np.delete(status, 1, 0) == 0).all()
+    # a lane and the same trajectory alone agree to the method's accuracy (about 1e-5 here),
+    # not to rounding as dopri5's do: rounding differs between the two programs, and the
+    # error estimate, a difference of the acceleration variable a, is noisy enough that some
+    # accept-or-reject decisions flip, so the step sequences differ a little
     for k in (0, 2):
         one = run(lengths[k])
-        np.testing.assert_allclose(np.asarray(batch.q[k]), np.asarray(one.q), atol=1e-12)
-        assert int(batch.steps[k]) == int(one.steps)
+        np.testing.assert_allclose(np.asarray(batch.q[k]), np.asarray(one.q), atol=2e-5)
+        assert abs(int(batch.steps[k]) - int(one.steps)) <= 0.1 * int(one.steps)
 
     def final_angle(L):
         return run(L).q[-1, 2]
