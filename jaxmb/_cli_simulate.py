@@ -272,6 +272,11 @@ def _run(args) -> int:
     # (a bool: the rank read above covers what C_q's structure shows, so simulate need not
     # read it again)
     method = args.method or ("generalized-alpha" if label in _STIFF else "dopri5")
+    if method == "generalized-alpha" and redundant:
+        raise CliError("--method generalized-alpha needs independent constraints, and this run "
+                       "takes the redundant solve (redundant constraints, --redundant, or a "
+                       "model that goes through singular configurations): use --method "
+                       "dopri5")
     if method != "dopri5":
         print(f"  method: {method}" + ("" if args.method else " (a stiff model)"))
     res = jaxmb.simulate(dyn, q_init, q_dot_init, times, params, method=method,

@@ -24,6 +24,7 @@ that the same steps give.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Callable
 from typing import Any, ClassVar, NamedTuple
 
@@ -184,18 +185,19 @@ class GeneralizedAlpha:
     C_q^T lam = Q, C = 0, in the form of Arnold and Brüls (2007): Newmark's formulas for q and
     v in an acceleration-like variable a, with (1 - alpha_m) a_{n+1} + alpha_m a_n =
     (1 - alpha_f) q_ddot_{n+1} + alpha_f q_ddot_n, and the equations of motion and C = 0 at
-    t_{n+1} solved by Newton's method for (q_ddot_{n+1}, lam_{n+1}) (Jacobian by ``jax.jacfwd``,
-    the constraint rows scaled by 1 / (beta' h^2) so that it stays well conditioned as h
-    shrinks). Second order, A-stable, its high-frequency damping set by ``rho_inf`` (the
-    spectral radius at infinite step: 1 keeps every mode, the trapezoidal rule; 0 removes the
-    highest at once): alpha_m = (2 rho - 1)/(rho + 1), alpha_f = rho/(rho + 1), gamma = 1/2 +
-    alpha_f - alpha_m, beta = (gamma + 1/2)^2 / 4. HHT-alpha is the case alpha_m = 0.
+    t_{n+1} solved by simplified Newton iterations for (q_ddot_{n+1}, lam_{n+1}) (the Jacobian
+    by ``jax.jacfwd`` at the predictor, LU-factored once per step, its constraint rows scaled
+    by 1 / (beta' h^2) so that it stays well conditioned as h shrinks). Second order,
+    A-stable, its high-frequency damping set by ``rho_inf`` (the spectral radius at infinite
+    step: 1 keeps every mode; 0 removes the highest at once): alpha_m = (2 rho - 1)/(rho +
+    1), alpha_f = rho/(rho + 1), gamma = 1/2 + alpha_f - alpha_m, beta = (gamma + 1/2)^2 / 4
+    (Newmark's trapezoidal rule at rho = 1).
 
     The error estimate is the leading term of the local error in q, (beta - 1/6 + (alpha_m -
     alpha_f)/2) h^2 (a_{n+1} - a_n), as a root mean square over q's components (v's is of
-    higher order). ``max_iterations`` Newton iterations at most; a step whose iterations do
-    not converge (the change in q below 1/100 of the tolerance) is retried five times
-    smaller."""
+    higher order). ``max_iterations`` Newton iterations at most; they have converged when the
+    changes they make to q and to v are below 1/100 of the tolerance, and a step whose
+    iterations do not converge (or stop contracting) is retried five times smaller."""
 
     rho_inf: float = 0.9
     max_iterations: int = 10
@@ -205,9 +207,10 @@ class GeneralizedAlpha:
 
     def __post_init__(self):
         rho = self.rho_inf
-        if not (isinstance(rho, (int, float)) and 0.0 <= rho <= 1.0):
+        if isinstance(rho, bool) or not (isinstance(rho, numbers.Real) and 0.0 <= rho <= 1.0):
             raise ValueError(f"rho_inf must be a number in [0, 1], got {rho!r}")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+        it = self.max_iterations
+        if isinstance(it, bool) or not (isinstance(it, numbers.Integral) and it >= 1):
             raise ValueError(f"max_iterations must be an int >= 1, got "
                              f"{self.max_iterations!r}")
 
@@ -250,7 +253,9 @@ class GeneralizedAlpha:
         am, af, gamma, beta = self.coefficients
         q, v = y[:n], y[n:]
         a, qdd, lam, h_prev = memory
-        h = jnp.where(h > 0, h, 1.0)  # (only a refused or finished run tries h = 0 here)
+        # (h = 0 comes here only where both branches of the cond run: under vmap, for a lane's
+        # first attempt, whose result is not used)
+        h = jnp.where(h > 0, h, 1.0)
         # a lags q_ddot by (alpha_m - alpha_f) h: a new step size moves it along, or the
         # method falls to first order with variable steps
         a = qdd + (a - qdd) * jnp.where(h_prev > 0, h / jnp.where(h_prev > 0, h_prev, 1.0), 1.0)
@@ -464,7 +469,9 @@ def integrate(method, system: System, project, output, y0, times, rtol, atol, ma
         code = jnp.where(refused, st.start_code, code)
         i = jnp.where(refused & c.first, 0, i)
         tried = trying & ~refused & ~c.first
-        failure = jnp.where(tried & ~fine, jnp.maximum(st.code, c.failure), c.failure)
+        # (the codes of the steps that failed since the last accepted one)
+        failure = jnp.where(tried & ~fine, jnp.maximum(st.code, c.failure),
+                            jnp.where(tried & accept, _OK, c.failure))
         underflow = jnp.where(failure > _OK, failure, DynamicsStatus.STEP_SIZE_UNDERFLOW)
         # (an accepted step onto the last time finishes the run whatever its size)
         code = jnp.where(tried & ~(accept & landing) & (h_next <= 10 * eps * jnp.abs(t_new)),

@@ -53,8 +53,9 @@ _MESSAGES = {
         "reached, or loosen rtol."),
     DynamicsStatus.MAX_STEPS: (
         "max_steps steps were not enough to reach the last time: raise max_steps, loosen "
-        "rtol, or split the run; a stiff model (stiff springs or dampers, where an explicit "
-        "method takes tiny steps however loose rtol is) needs method='generalized-alpha'."),
+        "rtol, or split the run; a stiff model (stiff springs or dampers, where the explicit "
+        "method='dopri5' takes tiny steps however loose rtol is) needs "
+        "method='generalized-alpha'."),
     DynamicsStatus.PROJECTION_FAILED: (
         "projecting the state back onto C = 0 did not converge: the mechanism is near a "
         "singular configuration, or the step left the constraints too far (tighten rtol)."),

@@ -875,7 +875,8 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
                                        rtol, atol, max_steps)
     params_axis = batch_params_axis(params, B, batch_params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params) if batch_params and B else params
-    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else False, method)
+    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else
+                 bool(redundant), method)
     args = (rtol, atol, max_steps, params_axis)
     if mesh is None or B == 0:
         return _batch_jit(dyn, mode, q0s, q_dot0s, times, params, *args)

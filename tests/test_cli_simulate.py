@@ -261,3 +261,7 @@ def test_method_option_runs_the_implicit_integrator(capsys):
     with pytest.raises(SystemExit):
         cli.main(["simulate", "pendulum", "--method", "rk4"])
     assert "invalid choice: 'rk4'" in capsys.readouterr().err
+    # the implicit method takes independent constraints only: a clear error, not a traceback
+    assert cli.main(["simulate", "pendulum", "--steps", PENDULUM_STEPS, "--redundant",
+                     "--method", "generalized-alpha"]) == 2
+    assert "needs independent constraints" in capsys.readouterr().err

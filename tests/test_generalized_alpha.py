@@ -134,6 +134,11 @@ def test_methods_are_named_or_given_and_bad_ones_are_refused():
     with pytest.raises(ValueError, match="independent constraints"):
         jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, [0.0, 1.0], m.params, method=GA,
                        redundant=True)
+    with pytest.raises(ValueError, match="independent constraints"):  # an empty batch too
+        jaxmb.simulate_batch(m.dynamics, np.zeros((0, 3)), np.zeros((0, 3)), [0.0, 1.0],
+                             m.params, method=GA, redundant=True)
+    with pytest.raises(ValueError, match="rho_inf"):
+        jaxmb.GeneralizedAlpha(rho_inf=True)
     am, af, gamma, beta = jaxmb.GeneralizedAlpha(rho_inf=1.0).coefficients
     assert (am, af, gamma, beta) == (0.5, 0.5, 0.5, 0.25)  # the trapezoidal rule
     assert jaxmb.Dopri5() == jaxmb.Dopri5() and hash(jaxmb.GeneralizedAlpha(0.8)) == hash(
