@@ -153,13 +153,13 @@ def run_jaxmb(model, q0s, q_dot0s, times, rtol, atol, repeats, compile_run=True)
     return sim, best, max(first - best, 0.0) if compile_run else 0.0
 
 
-def saddle_rhs(model, P=None):
+def saddle_rhs(model):
     """The index-1 right-hand side y' = (q_dot, q_ddot) as a JAX user writes it for an ODE
-    library: the saddle-point system by jnp.linalg.solve."""
-    dyn, P = model.dynamics, model.params if P is None else P
+    library, rhs(t, y, params): the saddle-point system by jnp.linalg.solve."""
+    dyn = model.dynamics
     cons, n = dyn.constraints, len(model.q0)
 
-    def rhs(t, y, args=None):
+    def rhs(t, y, P):
         q, v = y[:n], y[n:]
         J = cons.C_q(q, t, P)
         m = J.shape[0]
@@ -180,19 +180,20 @@ def have_diffrax():
     return True
 
 
-def diffrax_solver(model, times, rtol, atol, solver_name, P=None):
-    """jit(vmap(diffeqsolve)) of the trajectories: (ys, accepted steps, rejected, ok)."""
+def diffrax_solver(model, times, rtol, atol, solver_name):
+    """jit(vmap(diffeqsolve)) of the trajectories, run(y0s, params) -> (ys, accepted steps,
+    rejected, ok); the params are an argument, so one compile serves every parameter set."""
     import diffrax
 
     solver = {"Tsit5": diffrax.Tsit5(), "Kvaerno5": diffrax.Kvaerno5()}[solver_name]
-    term = diffrax.ODETerm(saddle_rhs(model, P))
+    term = diffrax.ODETerm(saddle_rhs(model))
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
     ts = jnp.asarray(times)
 
     @jax.jit
-    def run(y0s):
+    def run(y0s, P):
         def one(y0):
-            sol = diffrax.diffeqsolve(term, solver, ts[0], ts[-1], None, y0,
+            sol = diffrax.diffeqsolve(term, solver, ts[0], ts[-1], None, y0, args=P,
                                       saveat=diffrax.SaveAt(ts=ts),
                                       stepsize_controller=controller, max_steps=100_000,
                                       throw=False)
@@ -208,7 +209,7 @@ def run_diffrax(model, q0s, q_dot0s, times, rtol, atol, solver_name, repeats):
     """(q, q_dot, best wall time, compile time, accepted steps, rejected, failures)."""
     run = diffrax_solver(model, times, rtol, atol, solver_name)
     y0s = jnp.concatenate([jnp.asarray(q0s), jnp.asarray(q_dot0s)], axis=1)
-    out, wall, comp = _timed(lambda: run(y0s), repeats)
+    out, wall, comp = _timed(lambda: run(y0s, model.params), repeats)
     n = q0s.shape[1]
     ys, steps, rej, ok = (np.asarray(a) for a in out)
     return ys[..., :n], ys[..., n:], wall, comp, steps, rej, int((~ok).sum())
@@ -649,6 +650,8 @@ def stiff(args, device):
     jx(params(STIFF_K[0]), STIFF_RTOL, STIFF_ATOL, "generalized-alpha")
     first_ga = time.perf_counter() - t0
     diffrax = have_diffrax()
+    if diffrax:  # (one compile for all k, as jaxmb's)
+        kvaerno = diffrax_solver(model, times, STIFF_RTOL, STIFF_ATOL, "Kvaerno5")
     rows, comp, comp_ga = [], None, None
     for k in STIFF_K:
         P = params(k)
@@ -674,9 +677,8 @@ def stiff(args, device):
             err=float(np.max(np.abs(np.asarray(sim.q[-1]) - ref))),
             ok=bool(np.all(np.asarray(sim.status) == 0)))
         if diffrax:
-            run = diffrax_solver(model, times, STIFF_RTOL, STIFF_ATOL, "Kvaerno5", P)
             y0 = jnp.concatenate([jnp.asarray(q0), jnp.asarray(qd0)])[None]
-            out, wall, comp_d = _timed(lambda run=run, y0=y0: run(y0), max(args.repeats, 3))
+            out, wall, comp_d = _timed(lambda y0=y0, P=P: kvaerno(y0, P), max(args.repeats, 3))
             row["diffrax Kvaerno5"] = dict(
                 steps=int(out[1][0]), rejected=int(out[2][0]), wall_s=wall, compile_s=comp_d,
                 err=float(np.max(np.abs(np.asarray(out[0][0, -1, :3]) - ref))),

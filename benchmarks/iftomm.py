@@ -19,8 +19,9 @@ tolerances (rtol 1e-8, atol 1e-10), float64:
 Per problem: accepted and rejected steps; the compile time (the first call's wall time minus
 a warm one's); the warm wall time (median of three calls, each ended by block_until_ready);
 the energy balance, max |E(t) - E(0) - W(t)| over the outputs, with E = T + V and W the work
-of the driving torque (A03: tau (beta - beta0)) and of the dampers (A05: the integral of c
-(dl/dt)^2 by Simpson's rule over 1001 outputs, which A05 takes for it); no other problem has
+of the driving torque (A03: tau (beta - beta0)) and of the dampers (A05: the integral of the
+dampers' power, -q_dot . Q_damping with Q_damping the forces the damping coefficient gives, by
+Simpson's rule over 1001 outputs, which A05 takes for it); no other problem has
 a driver or a damper;
 the constraint drift max|C|; and the error against a reference:
   A01  the exact solution, sin(theta / 2) = k sn(K(k) - t sqrt(g / L), k), k = sin(theta0 / 2)
@@ -109,22 +110,13 @@ def energy(qk, vk):
             - p["mom"] * (qk[0] - m.q0[0]))
 
 E = np.asarray(jax.vmap(energy)(jnp.asarray(q), jnp.asarray(q_dot)))
-if name == "A05":  # plus the work the dampers took out
+if name == "A05":  # plus the work the dampers took out: their power is -q_dot . Q_damping,
+    # Q_damping the part of the model's forces that its damping parameter c gives
     from scipy.integrate import cumulative_simpson
-    sl = m.coordinate_names.index("x_slider")
+    undamped = dict(m.params, c=0.0)
 
     def damper_power(qk, vk):
-        total = 0.0
-        for k, side in ((1, 1.0), (2, -1.0)):
-            a = m.coordinate_names.index(f"x_arm{k}")
-            d = 5.0 * 0.5 / 5.3
-            def length(x):
-                arm = spatial.point(x[a:a + 7], jnp.array([0.0, 0.0, -d]))
-                slider = spatial.point(x[sl:sl + 7], jnp.array([side * 0.05, 0.0, 0.0]))
-                return jnp.linalg.norm(arm - slider)
-            rate = jax.jvp(length, (qk,), (vk,))[1]
-            total = total + m.params["c"] * rate ** 2
-        return total
+        return -vk @ (m.dynamics.Q(qk, vk, 0.0, m.params) - m.dynamics.Q(qk, vk, 0.0, undamped))
 
     P = np.asarray(jax.vmap(damper_power)(jnp.asarray(q), jnp.asarray(q_dot)))
     E = E + np.concatenate([[0.0], cumulative_simpson(P, x=times)])

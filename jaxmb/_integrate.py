@@ -56,6 +56,14 @@ _P = np.array([
     [0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
     [0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423]])
 
+# the tableau as one 7 x 7 matrix whose last row is the fifth-order weights (the seventh stage
+# is f at the new point; stage 0 is f at the state itself), and the stages' nodes
+_TABLEAU = np.zeros((7, 7))
+for _row, _coeffs in enumerate(_A):
+    _TABLEAU[_row, :len(_coeffs)] = _coeffs
+_TABLEAU[6, :6] = _B
+_NODES = np.append(_C, 1.0)
+
 RUNNING = -1  # the loop's own code while it runs (never returned)
 _OK = int(DynamicsStatus.OK)
 
@@ -101,7 +109,7 @@ class Step(NamedTuple):
     start_code: Any  # the code f gave at (t, y) (a method that does not evaluate it there
     # after the first attempt gives OK)
     code: Any  # the code of the rest of the step (stages or iterations that failed)
-    dense: Any  # what :meth:`interpolate` needs
+    dense: Any  # what :meth:`interpolate` needs beyond the step's ends and their memories
     memory: Any  # what the new state carries into the next step
 
 
@@ -147,15 +155,8 @@ class Dopri5:
 
     def step(self, system, t, y, memory, h, first, rtol, atol):
         dtype = y.dtype
-        # the tableau as one 7 x 7 matrix whose last row is the fifth-order weights (the
-        # seventh stage is f at the new point); stage 0 is f at the state itself. The stages
-        # run as a loop, so f compiles once
-        tableau = np.zeros((7, 7))
-        for row, coeffs in enumerate(_A):
-            tableau[row, :len(coeffs)] = coeffs
-        tableau[6, :6] = _B
-        tableau = jnp.asarray(tableau, dtype)
-        nodes = jnp.asarray(np.append(_C, 1.0), dtype)
+        # the stages run as a loop, so f compiles once
+        tableau, nodes = jnp.asarray(_TABLEAU, dtype), jnp.asarray(_NODES, dtype)
 
         def stage(s, carry):
             K, codes = carry
@@ -174,7 +175,7 @@ class Dopri5:
         """The state the next step starts from: the projected one."""
         return y_projected
 
-    def interpolate(self, system, y, h, K, s):
+    def interpolate(self, system, y, memory, y_new, memory_new, h, K, s):
         powers = jnp.stack([s, s ** 2, s ** 3, s ** 4])
         return y + h * _combine(jnp.sum(jnp.asarray(_P, y.dtype) * powers, axis=1), K)
 
@@ -227,9 +228,8 @@ class GeneralizedAlpha:
         return (jnp.zeros((n,), y0.dtype), jnp.zeros((n,), y0.dtype),
                 jnp.zeros((m,), y0.dtype), jnp.zeros((), y0.dtype))
 
-    def dense_like(self, system, y0):  # the step's end and the accelerations at its ends
-        n = system.n
-        return (y0, jnp.zeros((n,), y0.dtype), jnp.zeros((n,), y0.dtype))
+    def dense_like(self, system, y0):  # (the ends and their q_ddot are all it needs)
+        return ()
 
     def step(self, system, t, y, memory, h, first, rtol, atol):
         if system.residual is None:
@@ -244,8 +244,8 @@ class GeneralizedAlpha:
         code = jnp.where(jnp.all(jnp.isfinite(dy)), code, _or_nonfinite(code))
         qdd = jnp.where(jnp.isfinite(dy[n:]), dy[n:], 0.0)
         zero = jnp.zeros((), y.dtype)
-        return Step(y, zero, dy, code.astype(jnp.int32), jnp.zeros((), jnp.int32),
-                    (y, qdd, qdd), (qdd, qdd, memory[2], zero))
+        return Step(y, zero, dy, code.astype(jnp.int32), jnp.zeros((), jnp.int32), (),
+                    (qdd, qdd, memory[2], zero))
 
     def _newton(self, system, t, y, memory, h, rtol, atol):
         n = system.n
@@ -311,7 +311,7 @@ class GeneralizedAlpha:
         err = (beta - 1 / 6 + (am - af) / 2) * h * h * (a1 - a)
         norm = _error_norm(err, q, q1, rtol, atol)
         return Step(y_new, norm, jnp.zeros_like(y), jnp.zeros((), jnp.int32),
-                    code.astype(jnp.int32), (y_new, qdd, qdd1), (a1, qdd1, lam1, h))
+                    code.astype(jnp.int32), (), (a1, qdd1, lam1, h))
 
     def commit(self, system, y, y_projected):
         """The state the next step starts from: the projected positions (C = 0 holds there to
@@ -321,11 +321,11 @@ class GeneralizedAlpha:
         n = system.n
         return jnp.concatenate([y_projected[:n], y[n:]])
 
-    def interpolate(self, system, y, h, dense, s):
+    def interpolate(self, system, y, memory, y1, memory1, h, dense, s):
         """Cubic Hermite interpolation of q by (q, v) and of v by (v, q_ddot) at the step's
-        ends."""
+        ends (q_ddot from their memories)."""
         n = system.n
-        y1, qdd0, qdd1 = dense
+        qdd0, qdd1 = memory[1], memory1[1]
         h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
         h01, h11 = 3 * s ** 2 - 2 * s ** 3, s ** 3 - s ** 2
         q = h00 * y[:n] + h10 * h * y[n:] + h01 * y1[:n] + h11 * h * y1[n:]
@@ -338,7 +338,7 @@ METHODS = {"dopri5": Dopri5, "generalized-alpha": GeneralizedAlpha}
 
 def method_of(method):
     """A method object from a name of :data:`METHODS` or an instance of one of them."""
-    if isinstance(method, (Dopri5, GeneralizedAlpha)):
+    if isinstance(method, tuple(METHODS.values())):
         return method
     if isinstance(method, str) and method in METHODS:
         return METHODS[method]()
@@ -412,8 +412,9 @@ def integrate(method, system: System, project, output, y0, times, rtol, atol, ma
         at_output = c.pending & ~c.first & (c.i < N) & (tau < t_cand)
         frac = (tau - c.t) / jnp.where(c.h_used > 0, c.h_used, 1.0)
         arg_t = jnp.where(at_output, tau, t_cand)
-        arg_y = jnp.where(at_output, method.interpolate(system, c.y, c.h_used, c.dense, frac),
-                          c.candidate)
+        arg_y = jnp.where(at_output, method.interpolate(system, c.y, c.memory, c.candidate,
+                                                        c.cand_memory, c.h_used, c.dense,
+                                                        frac), c.candidate)
         # (after a rejected step too, where nothing waits: a lax.cond costs more than the
         # projections it would skip)
         y_proj, pcode = project(arg_t, arg_y)

@@ -613,9 +613,10 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         return r, jnp.where(jnp.all(jnp.isfinite(r)), 0, DynamicsStatus.NONFINITE).astype(
             jnp.int32)
 
+    m = jax.eval_shape(lambda x: cons(x, times[0], params), q0).shape[0]
+
     def project(t, y):
         q, q_dot = split(y)
-        m = jax.eval_shape(lambda x: cons(x, t, params), q).shape[0]
         if not m:
             return y, jnp.zeros((), jnp.int32)
         q = _project_positions(cons, q, t, params, redundant)
@@ -637,7 +638,6 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
-    m = jax.eval_shape(lambda x: cons(x, times[0], params), q0).shape[0]
     out = integrate(mode.method, System(f, n, m, residual), project, output,
                     jnp.concatenate([q0, q_dot0]), times, rtol, atol, max_steps)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
@@ -719,7 +719,7 @@ class _Mode(NamedTuple):
 
 
 def _mode(redundant, method) -> _Mode:
-    method = method_of(method)
+    """``method``: a method object (from :func:`method_of`)."""
     if redundant and isinstance(method, GeneralizedAlpha):
         raise ValueError("method='generalized-alpha' needs independent constraints (its "
                          "Newton iterations solve for every multiplier); redundant "

@@ -141,7 +141,7 @@ def flyball_governor(stiffness: float = 8e5, damping: float = 4e4, ball: float =
     Bodies ``shaft``, ``slider``, ``arm1`` and ``arm2`` (spatial, each at its centre of mass; an
     arm's includes its ball), 28 coordinates, 24 equations, 4 degrees of freedom.
     """
-    arm_mass, d, across, along = _arm(float(ball))
+    d = _arm(float(ball))[1]
     W = float(spin)
     # the arms' directions from their hinges, 30 degrees below the horizontal
     c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
