@@ -8,17 +8,46 @@ one of them compiled is loaded by the others instead of compiled again. A test t
 the cache itself points ``JAXMB_CACHE_DIR`` somewhere else.
 
 Compiling is most of the suite's time and the programs run briefly, so the tests (and the
-processes they start, through the environment) compile with ``jax_disable_most_optimizations``:
-about a quarter less compile time, the same results to rounding; the benchmarks, the command
-line and users keep XLA's full pipeline.
+processes they start, through the environment) compile with ``jax_disable_most_optimizations``
+and, where the installed XLA knows the option, without XLA:CPU's MLIR fusion emitters
+(``--xla_cpu_use_fusion_emitters=false``: the older emitters compile in about half the time,
+and the programs run faster at this optimization level). The results are the same to rounding;
+the benchmarks, the command line and users keep XLA's default pipeline.
 """
 
 import atexit
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+_CHEAP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _cheap_emitters():
+    """Add ``_CHEAP_EMITTERS`` to ``XLA_FLAGS`` where XLA accepts it (an XLA that does not know
+    a flag aborts the process, so a child process tries it first); once per run: the test
+    processes and the ones they start inherit the result."""
+    if "JAXMB_TEST_XLA_FLAGS" in os.environ:
+        os.environ["XLA_FLAGS"] = os.environ["JAXMB_TEST_XLA_FLAGS"]
+        return
+    flags = (os.environ.get("XLA_FLAGS", "") + " " + _CHEAP_EMITTERS).strip()
+    probe = subprocess.run(
+        [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
+        env=dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu"),
+        capture_output=True, text=True, timeout=120)
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = flags
+    else:
+        print(f"tests/conftest.py: XLA refused {_CHEAP_EMITTERS}; the tests compile without it "
+              f"({probe.stderr.strip().splitlines()[-1:]})", file=sys.stderr)
+    os.environ["JAXMB_TEST_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
+
+
+_cheap_emitters()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -83,7 +83,9 @@ def test_redundant_by_default_from_the_structure_and_told_where_only_values_show
     jitted = jax.jit(lambda q0: jaxmb.simulate(twice, q0, m.q_dot0, times, m.params))(m.q0)
     for sim in (eager, jitted):
         assert (np.asarray(sim.status) == DynamicsStatus.REDUNDANT).all() and sim.ok.all()
-    np.testing.assert_allclose(np.asarray(eager.q), np.asarray(jitted.q), rtol=0, atol=1e-14)
+    # the same path; two programs, which XLA may round differently (the augmented Lagrangian
+    # iterations and the steps carry a last-bit difference along)
+    np.testing.assert_allclose(np.asarray(eager.q), np.asarray(jitted.q), rtol=0, atol=1e-12)
     hidden = jaxmb.Dynamics(scaled, base.mass_matrix, base.forces)
     with pytest.raises(ValueError, match="1 dependent row.*pass redundant=True"):
         jaxmb.simulate(hidden, m.q0, m.q_dot0, times, m.params)

@@ -42,7 +42,10 @@ def test_globalised_methods_converge_where_newton_does_not():
     assert same.mean() > 0.7
     np.testing.assert_array_equal(np.asarray(auto.steps)[same],
                                   np.asarray(newton.steps)[same])
-    np.testing.assert_array_equal(np.asarray(auto.q)[same], np.asarray(newton.q)[same])
+    # (two programs: XLA may round their arithmetic differently, by an ulp or two)
+    q_auto, q_newton = np.asarray(auto.q)[same], np.asarray(newton.q)[same]
+    np.testing.assert_allclose(q_auto, q_newton, rtol=0,
+                               atol=4 * np.finfo(float).eps * np.max(np.abs(q_newton)))
 
 
 def _dyad_on_four_bar(theta=0.7):

@@ -9,9 +9,9 @@ SCRIPT = os.path.join(os.path.dirname(__file__), "scripts", "sharded_solves.py")
 
 
 def test_sharded_batches_equal_single_device_runs():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
-    )
+    # (the suite's own XLA flags, if any, and four CPU devices)
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     proc = subprocess.run(
         [sys.executable, SCRIPT], env=env, capture_output=True, text=True, timeout=600
     )
