@@ -9,18 +9,25 @@ median, the accepted steps and the final q (to check that two settings agree).
     JAXMB_DISABLE=buffering python benchmarks/simulate_compile.py   # a speed device off
 
 float64, 101 output times; the double pendulum over 10 s, the heavy top over 1 s, Andrews'
-squeezer (undriven, as the IVP test set has it) over 0.03 s.
+squeezer (undriven, as the IVP test set has it) over 0.03 s, Bricard's mechanism (35
+coordinates, a redundant constraint) over 1 s, and the flyball governor (28 coordinates, the
+implicit method) over 0.5 s at rtol = atol = 1e-6. ``--models NAME ...`` picks some.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
 import sys
 
-MODELS = {"double_pendulum": ({}, 10.0), "heavy_top": ({}, 1.0),
-          "andrews_squeezer": ({"driven": False}, 0.03)}
+# model: (its keyword arguments, time span, simulate's options)
+MODELS = {"double_pendulum": ({}, 10.0, {}), "heavy_top": ({}, 1.0, {}),
+          "andrews_squeezer": ({"driven": False}, 0.03, {}),
+          "bricard": ({}, 1.0, {"redundant": True}),
+          "flyball_governor": ({}, 0.5, {"method": "generalized-alpha", "rtol": 1e-6,
+                                         "atol": 1e-6})}
 
 _CHILD = r"""
 import json, sys, time
@@ -31,12 +38,14 @@ import jaxmb
 compile_s = []
 jax.monitoring.register_event_duration_secs_listener(
     lambda e, d, **kw: compile_s.append(d) if e.endswith("backend_compile_duration") else None)
-name, kwargs, T = sys.argv[1], json.loads(sys.argv[2]), float(sys.argv[3])
+name, T = sys.argv[1], float(sys.argv[3])
+kwargs, opts = json.loads(sys.argv[2]), json.loads(sys.argv[4])
 m = getattr(jaxmb.models, name)(**kwargs)
 times = np.linspace(0.0, T, 101)
 def run():
     t0 = time.perf_counter()
-    r = jax.block_until_ready(jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params))
+    r = jax.block_until_ready(jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params,
+                                             **opts))
     return time.perf_counter() - t0, r
 first, r = run()
 xla = sum(compile_s)
@@ -47,13 +56,18 @@ print(json.dumps(dict(first=first, xla=xla, warm=warm, steps=int(r.steps),
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
+    args = parser.parse_args()
     env = dict(os.environ, JAXMB_NO_CACHE="1")
     env.pop("JAXMB_CACHE_DIR", None)
     print(f"JAXMB_DISABLE={os.environ.get('JAXMB_DISABLE', '')!r}")
     print("| model | first call | XLA compile | warm | steps | q(T)[:3] |")
     print("| --- | --: | --: | --: | --: | --- |")
-    for name, (kwargs, T) in MODELS.items():
-        out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T)],
+    for name in args.models:
+        kwargs, T, opts = MODELS[name]
+        out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T),
+                              json.dumps(opts)],
                              env=env,
                              capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])

@@ -38,14 +38,19 @@ logger = logging.getLogger("jaxmb")
 # docs/performance.md): XLA:CPU's YNNPACK fusions of reductions, which cost more than XLA's own
 # loops on the small matrices of a Newton step, turned off
 MEASURED_OPTIONS = (("xla_cpu_experimental_ynn_fusion_type", ""),)
+# and for a single trajectory, whose first call is mostly XLA's compile: XLA:CPU's older loop
+# emitters instead of its MLIR fusion emitters (half the compile, and no slower once compiled),
+# with the YNNPACK fusions left on (jaxlib 0.10.2 hung executing Bricard's simulation compiled
+# with both off); a batch, whose time is mostly running, keeps MEASURED_OPTIONS
+TRAJECTORY_OPTIONS = (("xla_cpu_use_fusion_emitters", False),)
 
 
 @functools.cache
-def _accepted_options() -> tuple:
-    """The options of MEASURED_OPTIONS that this jaxlib's compiler for the default backend
-    accepts, found by compiling a trivial program with each (once per process)."""
+def _accepted_options(options: tuple) -> tuple:
+    """The ``options`` that this jaxlib's compiler for the default backend accepts, found by
+    compiling a trivial program with each (once per process)."""
     accepted = []
-    for name, value in MEASURED_OPTIONS:
+    for name, value in options:
         probe = jax.jit(lambda x: x + 1, compiler_options={name: value})
         try:
             probe.lower(np.float32(0)).compile()
@@ -58,12 +63,13 @@ def _accepted_options() -> tuple:
     return tuple(accepted)
 
 
-def compile_options() -> dict:
-    """The XLA compiler options jaxmb's kernels are compiled with: those of MEASURED_OPTIONS
-    that the compiler accepts, none where ``JAXMB_DISABLE`` names ``xla_options``."""
+def compile_options(options: tuple = MEASURED_OPTIONS) -> dict:
+    """The XLA compiler options a kernel is compiled with: those of ``options``
+    (MEASURED_OPTIONS, or TRAJECTORY_OPTIONS for one simulation) that the compiler accepts,
+    none where ``JAXMB_DISABLE`` names ``xla_options``."""
     if not _speed.enabled("xla_options"):
         return {}
-    return dict(_accepted_options())
+    return dict(_accepted_options(tuple(options)))
 
 
 _KERNELS: list = []  # every kernel made, for clear_caches
@@ -72,16 +78,17 @@ _KERNELS: list = []  # every kernel made, for clear_caches
 class _Kernel:
     """See :func:`kernel`."""
 
-    def __init__(self, fun, static_argnames):
+    def __init__(self, fun, static_argnames, options):
         self._fun = fun
         self._static = tuple(static_argnames)
+        self._options = tuple(options)
         self._plain = jax.jit(fun, static_argnames=self._static)
         self._with_options = {}  # sorted options -> jax.jit(fun, compiler_options=...)
         functools.update_wrapper(self, fun)
         _KERNELS.append(self)
 
     def __call__(self, *args, **kwargs):
-        options = {} if is_traced(args, kwargs) else compile_options()
+        options = {} if is_traced(args, kwargs) else compile_options(self._options)
         if not options:
             return self._plain(*args, **kwargs)
         key = tuple(sorted(options.items()))
@@ -112,12 +119,12 @@ class _Kernel:
             jitted.clear_cache()
 
 
-def kernel(fun=None, *, static_argnames=()):
-    """``jax.jit(fun, static_argnames=...)`` with :func:`compile_options` where called from
-    outside a transformation: the one way jaxmb compiles its programs."""
+def kernel(fun=None, *, static_argnames=(), options=MEASURED_OPTIONS):
+    """``jax.jit(fun, static_argnames=...)`` with :func:`compile_options` of ``options`` where
+    called from outside a transformation: the one way jaxmb compiles its programs."""
     if fun is None:
-        return functools.partial(kernel, static_argnames=static_argnames)
-    return _Kernel(fun, static_argnames)
+        return functools.partial(kernel, static_argnames=static_argnames, options=options)
+    return _Kernel(fun, static_argnames, options)
 
 
 # --------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import solvers
-from ._compile import kernel
+from ._compile import TRAJECTORY_OPTIONS, kernel
 from ._integrate import Dopri5, GeneralizedAlpha, System, integrate, method_of
 from ._status import DynamicsStatus
 from ._validation import (
@@ -727,7 +727,7 @@ def _mode(redundant, method) -> _Mode:
     return _Mode(bool(redundant), method)
 
 
-@kernel(static_argnames=("dyn", "mode"))
+@kernel(static_argnames=("dyn", "mode"), options=TRAJECTORY_OPTIONS)
 def _simulate_jit(dyn, mode, q0, q_dot0, times, params, rtol, atol, max_steps):
     run = _differentiable(dyn, mode, jnp.asarray(rtol, q0.dtype),
                           jnp.asarray(atol, q0.dtype), max_steps)

@@ -12,7 +12,8 @@ processes they start, through the environment) compile with ``jax_disable_most_o
 and, where the installed XLA knows the option, without XLA:CPU's MLIR fusion emitters
 (``--xla_cpu_use_fusion_emitters=false``: the older emitters compile in about half the time,
 and the programs run faster at this optimization level). The results are the same to rounding;
-the benchmarks, the command line and users keep XLA's default pipeline.
+the benchmarks, the command line and users keep XLA's default pipeline, and
+``tests/test_devices.py`` checks jaxmb's own XLA options under it.
 """
 
 import atexit

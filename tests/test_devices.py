@@ -2,7 +2,11 @@
 the same iteration counts and the same numbers (to a few units of rounding) with each device
 off (``JAXMB_DISABLE``) as with all of them on."""
 
+import json
 import logging
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -167,3 +171,37 @@ def test_chunks_on_threads_give_the_same_bits(rng, caplog):
         assert np.mean(np.asarray(many.status) == Status.CONVERGED) > 0.9
         if q is q0s:
             assert int(many.status[3]) == Status.NONFINITE
+
+
+_OPTIONS_SCRIPT = r"""
+import json, os
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import jaxmb
+m = jaxmb.models.pendulum()
+times = np.linspace(0.0, 2.0, 21)
+out = {}
+for disable in ("", "xla_options"):
+    os.environ["JAXMB_DISABLE"] = disable
+    s = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params, rtol=1e-9, atol=1e-9)
+    out[disable] = [np.asarray(s.q).tolist(), int(s.steps), int(s.rejected),
+                    np.asarray(s.status).tolist()]
+print(json.dumps(out))
+"""
+
+
+def test_xla_options_change_no_simulation_under_xlas_default_pipeline():
+    """simulate's XLA options (XLA:CPU's older loop emitters) against none, in a process with
+    XLA's default pipeline (this suite compiles with the older emitters everywhere, where the
+    option changes nothing): the same steps and statuses, and q to rounding carried along
+    the steps."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAX_DISABLE_MOST_OPTIMIZATIONS", "JAXMB_DISABLE")}
+    proc = subprocess.run([sys.executable, "-c", _OPTIONS_SCRIPT], env=env,
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = json.loads(proc.stdout.strip().splitlines()[-1])
+    on, off = runs[""], runs["xla_options"]
+    assert on[1:] == off[1:]
+    np.testing.assert_allclose(np.asarray(on[0]), np.asarray(off[0]), rtol=0, atol=1e-11)

@@ -94,12 +94,13 @@ for name, (model, guesses, opts) in cases.items():
     # the refilling queues
     runs = [("all", "")] + ([(jax.devices()[1:4], ""), ("all", "queue")]
                             if name == "seed_task4" else [])
+    before = os.environ.get("JAXMB_DISABLE", "")  # (what the suite turned off, if anything)
     for devices, disable in runs:
-        os.environ["JAXMB_DISABLE"] = disable
+        os.environ["JAXMB_DISABLE"] = ",".join(x for x in (before, disable) if x)
         got = jaxmb.solve_batch(
             model.constraints, q0s, 0.1, model.params, chunk_size=64, devices=devices, **opts
         )
-        os.environ["JAXMB_DISABLE"] = ""
+        os.environ["JAXMB_DISABLE"] = before
         label = (devices if isinstance(devices, str) else f"{len(devices)} devices") + (
             f", {disable} off" if disable else "")
         check(f"{name} {label}: equal to one device (to rounding)", same_to_rounding(ref, got))
