@@ -39,7 +39,7 @@ logger = logging.getLogger("jaxmb")
 # loops on the small matrices of a Newton step, turned off
 MEASURED_OPTIONS = (("xla_cpu_experimental_ynn_fusion_type", ""),)
 # and for a single trajectory, whose first call is mostly XLA's compile: XLA:CPU's older loop
-# emitters instead of its MLIR fusion emitters (1.4-1.9x less compile, as fast once compiled),
+# emitters instead of its MLIR fusion emitters (1.4-2.0x less compile; warm times within noise),
 # with the YNNPACK fusions left on (jaxlib 0.10.2 hung executing Bricard's simulation compiled
 # with both off); a batch, whose time is mostly running, keeps MEASURED_OPTIONS
 TRAJECTORY_OPTIONS = (("xla_cpu_use_fusion_emitters", False),)

@@ -30,21 +30,28 @@ _CHEAP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 
 def _cheap_emitters():
     """Add ``_CHEAP_EMITTERS`` to ``XLA_FLAGS`` where XLA accepts it (an XLA that does not know
-    a flag aborts the process, so a child process tries it first); once per run: the test
-    processes and the ones they start inherit the result."""
+    a flag aborts the process, so a child process tries it first) and the flags do not set
+    the option already; once per run: the test processes and the ones they start inherit the
+    result."""
     if "JAXMB_TEST_XLA_FLAGS" in os.environ:
         os.environ["XLA_FLAGS"] = os.environ["JAXMB_TEST_XLA_FLAGS"]
         return
-    flags = (os.environ.get("XLA_FLAGS", "") + " " + _CHEAP_EMITTERS).strip()
-    probe = subprocess.run(
-        [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
-        env=dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu"),
-        capture_output=True, text=True, timeout=120)
-    if probe.returncode == 0:
-        os.environ["XLA_FLAGS"] = flags
-    else:
-        print(f"tests/conftest.py: XLA refused {_CHEAP_EMITTERS}; the tests compile without it "
-              f"({probe.stderr.strip().splitlines()[-1:]})", file=sys.stderr)
+    given = os.environ.get("XLA_FLAGS", "")
+    if _CHEAP_EMITTERS.split("=")[0] not in given:
+        flags = (given + " " + _CHEAP_EMITTERS).strip()
+        try:
+            probe = subprocess.run(
+                [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
+                env=dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu"),
+                capture_output=True, text=True, timeout=120)
+            why = (probe.stderr.strip().splitlines() or [""])[-1] if probe.returncode else ""
+        except (OSError, subprocess.TimeoutExpired) as err:
+            why = f"{type(err).__name__}: {err}"
+        if not why:
+            os.environ["XLA_FLAGS"] = flags
+        else:
+            print(f"tests/conftest.py: XLA_FLAGS={flags!r} was refused; the tests compile "
+                  f"without {_CHEAP_EMITTERS} ({why})", file=sys.stderr)
     os.environ["JAXMB_TEST_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
 
 

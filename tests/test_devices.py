@@ -179,6 +179,12 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 import jaxmb
+try:  # whether this XLA takes the option at all (else both runs are the same program)
+    jax.jit(lambda x: x + 1, compiler_options={"xla_cpu_use_fusion_emitters": False}).lower(
+        np.float32(0)).compile()
+except Exception:
+    print(json.dumps(None))
+    raise SystemExit(0)
 m = jaxmb.models.pendulum()
 times = np.linspace(0.0, 2.0, 21)
 out = {}
@@ -197,11 +203,15 @@ def test_xla_options_change_no_simulation_under_xlas_default_pipeline():
     option changes nothing): the same steps and statuses, and q to rounding carried along
     the steps."""
     env = {k: v for k, v in os.environ.items()
-           if k not in ("XLA_FLAGS", "JAX_DISABLE_MOST_OPTIMIZATIONS", "JAXMB_DISABLE")}
+           if k not in ("JAX_DISABLE_MOST_OPTIMIZATIONS", "JAXMB_DISABLE")}
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if not f.startswith("--xla_cpu_use_fusion_emitters"))
     proc = subprocess.run([sys.executable, "-c", _OPTIONS_SCRIPT], env=env,
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = json.loads(proc.stdout.strip().splitlines()[-1])
+    if runs is None:
+        pytest.skip("this XLA does not take xla_cpu_use_fusion_emitters")
     on, off = runs[""], runs["xla_options"]
     assert on[1:] == off[1:]
     np.testing.assert_allclose(np.asarray(on[0]), np.asarray(off[0]), rtol=0, atol=1e-11)
