@@ -174,17 +174,16 @@ def test_chunks_on_threads_give_the_same_bits(rng, caplog):
 
 
 _OPTIONS_SCRIPT = r"""
-import json, os
+import json, logging, os
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 import jaxmb
-try:  # whether this XLA takes the option at all (else both runs are the same program)
-    jax.jit(lambda x: x + 1, compiler_options={"xla_cpu_use_fusion_emitters": False}).lower(
-        np.float32(0)).compile()
-except Exception:
-    print(json.dumps(None))
-    raise SystemExit(0)
+refused = []  # the options jaxmb's own probe finds this compiler refusing (it logs each)
+handler = logging.Handler()
+handler.emit = lambda record: refused.append(record.getMessage())
+logging.getLogger("jaxmb").addHandler(handler)
+logging.getLogger("jaxmb").setLevel(logging.INFO)
 m = jaxmb.models.pendulum()
 times = np.linspace(0.0, 2.0, 21)
 out = {}
@@ -193,6 +192,7 @@ for disable in ("", "xla_options"):
     s = jaxmb.simulate(m.dynamics, m.q0, m.q_dot0, times, m.params, rtol=1e-9, atol=1e-9)
     out[disable] = [np.asarray(s.q).tolist(), int(s.steps), int(s.rejected),
                     np.asarray(s.status).tolist()]
+out["refused"] = [r for r in refused if "xla_cpu_use_fusion_emitters" in r]
 print(json.dumps(out))
 """
 
@@ -200,8 +200,9 @@ print(json.dumps(out))
 def test_xla_options_change_no_simulation_under_xlas_default_pipeline():
     """simulate's XLA options (XLA:CPU's older loop emitters) against none, in a process with
     XLA's default pipeline (this suite compiles with the older emitters everywhere, where the
-    option changes nothing): the same steps and statuses, and q to rounding carried along
-    the steps."""
+    option changes nothing): the compiler takes the option (every supported jaxlib does; one
+    that refuses it makes the device do nothing), the same steps and statuses, and q to
+    rounding carried along the steps."""
     env = {k: v for k, v in os.environ.items()
            if k not in ("JAX_DISABLE_MOST_OPTIMIZATIONS", "JAXMB_DISABLE")}
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
@@ -210,8 +211,7 @@ def test_xla_options_change_no_simulation_under_xlas_default_pipeline():
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = json.loads(proc.stdout.strip().splitlines()[-1])
-    if runs is None:
-        pytest.skip("this XLA does not take xla_cpu_use_fusion_emitters")
+    assert runs["refused"] == [], runs["refused"]
     on, off = runs[""], runs["xla_options"]
     assert on[1:] == off[1:]
     np.testing.assert_allclose(np.asarray(on[0]), np.asarray(off[0]), rtol=0, atol=1e-11)
