@@ -9,14 +9,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg
 import numpy as np
 
 from .. import rotations as rot
 from ..constraints import Constraints, degrees_of_freedom
 
 __all__ = ["Body", "ForceElement", "Joint", "Mechanism", "Param", "applied_function",
-           "body_torque", "param", "point_force", "spring_damper"]
+           "body_torque", "geometric_joint", "param", "point_force", "spring_damper"]
 
 KINDS = ("planar", "spatial")
 PLANAR_COORDS = ("x", "y", "theta")
@@ -155,7 +154,7 @@ def vector(value, size, what):
         raise ValueError(f"{what} must have shape ({size},), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{what} must be finite, got {arr}")
-    return lambda params, dtype: jnp.asarray(arr, dtype)
+    return lambda params, dtype: np.asarray(arr, dtype)
 
 
 def scalar(value, what):
@@ -171,7 +170,7 @@ def scalar(value, what):
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != ():
         raise ValueError(f"{what} must be a scalar, got shape {arr.shape}")
-    return lambda params, dtype: jnp.asarray(arr, dtype)
+    return lambda params, dtype: np.asarray(arr, dtype)
 
 
 def unit_vector(value, size, what):
@@ -300,6 +299,11 @@ class Joint(NamedTuple):
       points: the body-fixed points the joint connects, as ``(body, resolve)`` pairs with
         ``resolve(params, dtype)`` the point in the body's frame (animations draw bodies
         through them); empty for drivers.
+      batch: ``(rows, geometry)`` where ``fn`` is ``rows(coords, geo, dtype)`` with ``geo``
+        the values ``resolve(params, dtype)`` of the resolvers in the tuple ``geometry``
+        (:func:`geometric_joint` makes such joints), or None. The mechanism evaluates the
+        joints that share ``rows`` together, vectorised over them, so its program does not
+        grow with their number; ``None`` (drivers, joints written by hand): ``fn`` alone.
     """
 
     name: str
@@ -309,6 +313,29 @@ class Joint(NamedTuple):
     equation_names: tuple
     kind: str
     points: tuple = ()
+    batch: tuple | None = None
+
+
+def geometric_joint(name, bodies, rows, geometry, equation_names, kind, points=()) -> Joint:
+    """A :class:`Joint` whose equations ``rows(coords, geo, dtype)`` depend on the bodies'
+    coordinates and on the geometry ``geo = tuple(r(params, dtype) for r in geometry)`` alone
+    (not on time): joints made with the same ``rows`` are evaluated as one vectorised block.
+    ``rows`` must be one function shared by those joints (defined once, not per joint)."""
+    geometry = tuple(geometry)
+
+    def fn(coords, t, params, dtype):
+        return rows(coords, tuple(r(params, dtype) for r in geometry), dtype)
+
+    return Joint(name, tuple(bodies), len(equation_names), fn, tuple(equation_names), kind,
+                 tuple(points), (rows, geometry))
+
+
+def _stack(values):
+    """Stack arrays along a new first axis: in NumPy where all are NumPy constants (one
+    constant in the program), else in JAX."""
+    if all(isinstance(v, np.ndarray | np.generic) for v in values):
+        return np.stack([np.asarray(v) for v in values])
+    return jnp.stack([jnp.asarray(v) for v in values])
 
 
 class ForceElement(NamedTuple):
@@ -401,6 +428,43 @@ def check_bodies(builder, kind, *bodies):
 
 def label(builder, *bodies):
     return f"{builder}({', '.join(b.name for b in bodies)})"
+
+
+class _States:
+    """The bodies' coordinates stacked, (nb, size), and for spatial bodies their rotation
+    matrices, (nb, 3, 3), computed once per evaluation; ``one`` gives one body's coordinates
+    (planar) or :class:`Frame` (spatial), ``many`` those of several bodies stacked (for a
+    vectorised block of joints). Index nb is the ground, whose pose stays a constant (so the
+    sparsity pattern of C_q sees the zeros it makes)."""
+
+    def __init__(self, mech, q):
+        nb, size = len(mech._bodies), mech.body_size
+        self.ground = nb
+        self.q = jnp.reshape(q, (nb, size))
+        self.spatial = mech.kind == "spatial"
+        dtype = q.dtype
+        if self.spatial:
+            self.A = rot.euler_parameters_to_matrix(self.q[:, 3:])
+            fixed = Frame(np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype),
+                          np.eye(3, dtype=dtype))
+        else:
+            fixed = np.zeros(3, dtype)
+        self._one = {nb: fixed}
+
+    def one(self, i):
+        if i not in self._one:
+            self._one[i] = Frame(self.q[i], self.A[i]) if self.spatial else self.q[i]
+        return self._one[i]
+
+    def many(self, indices):
+        k = len(indices)
+
+        def pick(x):
+            if indices == list(range(indices[0], indices[0] + k)):
+                return x[indices[0]:indices[0] + k]
+            return jnp.stack([x[i] for i in indices])
+
+        return Frame(pick(self.q), pick(self.A)) if self.spatial else pick(self.q)
 
 
 # --------------------------------------------------------------------------------------------
@@ -644,7 +708,15 @@ class Mechanism:
         joints = tuple(self._joints)
         n = self.n
         spatial = self.kind == "spatial"
-        ground = self.ground
+        index = {id(b): k for k, b in enumerate(bodies)}
+        index[id(self.ground)] = len(bodies)  # the ground is stacked after the bodies
+        # joints sharing a rows function, and the places of the ground among their bodies,
+        # form one vectorised block (in the order first met)
+        blocks: dict = {}
+        for k, j in enumerate(joints):
+            key = (("single", k) if j.batch is None else
+                   (j.batch[0], tuple(b.is_ground for b in j.bodies)))
+            blocks.setdefault(key, []).append(k)
 
         def fn(q, t, params=None):
             q = jnp.asarray(q)
@@ -652,13 +724,26 @@ class Mechanism:
                 raise ValueError(f"q must have shape ({n},) for this mechanism ({len(bodies)} "
                                  f"bodies), got shape {q.shape}")
             dtype = q.dtype
-            # Each body's state once per evaluation: its coordinates, and for spatial bodies a
-            # Frame holding its rotation matrix too, shared by all of its joints.
-            state = {id(b): b.coordinates(q) for b in (ground, *bodies)}
-            if spatial:
-                state = {k: as_frame(v) for k, v in state.items()}
-            rows = [j.fn(tuple(state[id(b)] for b in j.bodies), t, params, dtype)
-                    for j in joints]
+            states = _States(self, q)
+            rows = [None] * len(joints)
+            for members in blocks.values():
+                if len(members) == 1:
+                    j = joints[members[0]]
+                    rows[members[0]] = j.fn(tuple(states.one(index[id(b)]) for b in j.bodies),
+                                            t, params, dtype)
+                    continue
+                first = joints[members[0]]
+                # the ground (a constant pose) is not stacked: the same for every member
+                coords = tuple(states.one(states.ground) if b.is_ground else
+                               states.many([index[id(joints[k].bodies[a])] for k in members])
+                               for a, b in enumerate(first.bodies))
+                axes = tuple(None if b.is_ground else 0 for b in first.bodies)
+                geos = [tuple(r(params, dtype) for r in joints[k].batch[1]) for k in members]
+                geo = jax.tree_util.tree_map(lambda *xs: _stack(xs), *geos)
+                out = jax.vmap(lambda c, g, rows_=first.batch[0]: rows_(c, g, dtype),
+                               in_axes=(axes, 0))(coords, geo)
+                for a, k in enumerate(members):
+                    rows[k] = out[a]
             if spatial:
                 ps = jnp.reshape(q, (len(bodies), 7))[:, 3:]
                 rows.append(jnp.sum(ps * ps, axis=1) - 1.0)
@@ -738,22 +823,34 @@ class Mechanism:
     def _body_states(self, q):
         return {id(b): b.coordinates(q) for b in (self.ground, *self._bodies)}
 
+    def _masses(self, params, dtype):
+        """The bodies' masses, (nb,), and inertias, (nb,) planar or (nb, 3, 3) spatial."""
+        return (_stack([b.mass(params, dtype) for b in self._bodies]),
+                _stack([b.inertia(params, dtype) for b in self._bodies]))
+
     def mass_matrix(self, q, params=None):
         """The mass matrix M(q), (n, n): per planar body ``diag(m, m, I)``; per spatial body
         ``m I_3`` and, for its Euler parameters, ``4 G^T J' G`` (Haug; Nikravesh's
         ``4 L^T J' L``), which is singular along p (the normalisation constraint fixes it)."""
         q = jnp.asarray(q)
         dtype = q.dtype
-        blocks = []
-        for b in self._bodies:
-            m = b.mass(params, dtype)
-            if self.kind == "planar":
-                blocks.append(jnp.diag(jnp.stack([m, m, b.inertia(params, dtype)])))
-            else:
-                G = rot.g_matrix(q[b.offset + 3:b.offset + 7])
-                Jp = 4.0 * G.T @ b.inertia(params, dtype) @ G
-                blocks.append(jax.scipy.linalg.block_diag(m * jnp.eye(3, dtype=dtype), Jp))
-        return jax.scipy.linalg.block_diag(*blocks) if blocks else jnp.zeros((0, 0), dtype)
+        nb, size = len(self._bodies), self.body_size
+        if not nb:
+            return jnp.zeros((0, 0), dtype)
+        m, J = self._masses(params, dtype)
+        if self.kind == "planar":
+            return jnp.diag(jnp.stack([m, m, J], axis=1).astype(dtype).reshape(-1))
+        # all bodies at once: G (nb, 3, 4), 4 G^T J' G (nb, 4, 4) as broadcast products
+        G = rot.g_matrix(jnp.reshape(q, (nb, size))[:, 3:])
+        JG = jnp.sum(J[:, :, :, None] * G[:, None, :, :], axis=2)
+        Jp = 4.0 * jnp.sum(G[:, :, :, None] * JG[:, :, None, :], axis=1)
+        zeros = jnp.zeros((nb, 3, 4), dtype)
+        blocks = jnp.concatenate(
+            [jnp.concatenate([m[:, None, None] * jnp.eye(3, dtype=dtype), zeros], axis=2),
+             jnp.concatenate([jnp.swapaxes(zeros, 1, 2), Jp.astype(dtype)], axis=2)], axis=1)
+        diagonal = np.eye(nb, dtype=bool)[:, None, :, None]
+        full = jnp.where(diagonal, blocks[:, :, None, :], jnp.zeros((), dtype))
+        return full.reshape(nb * size, nb * size)
 
     def applied_forces(self, q, q_dot, t=0.0, params=None):
         """The generalised applied forces Q(q, q_dot, t), (n,): gravity, the force elements,
@@ -761,17 +858,25 @@ class Mechanism:
         ``8 G_dot^T J' G_dot p`` with ``G_dot = G(p_dot)``."""
         q, q_dot = jnp.asarray(q), jnp.asarray(q_dot)
         dtype = q.dtype
+        nb, size = len(self._bodies), self.body_size
         Q = jnp.zeros_like(q)
-        g = None if self._gravity is None else self._gravity(params, dtype)
-        for b in self._bodies:
-            m = b.mass(params, dtype)
-            if g is not None:
-                Q = Q.at[b.offset:b.offset + g.shape[0]].add(m * g)
+        if nb:
+            m, J = self._masses(params, dtype)
+            parts = []
+            if self._gravity is not None:
+                g = jnp.asarray(self._gravity(params, dtype), dtype)
+                parts.append(m[:, None] * g[None, :])
+            else:
+                parts.append(jnp.zeros((nb, 2 if self.kind == "planar" else 3), dtype))
             if self.kind == "spatial":
-                p, p_dot = q[b.offset + 3:b.offset + 7], q_dot[b.offset + 3:b.offset + 7]
-                Gd = rot.g_matrix(p_dot)
-                Q = Q.at[b.offset + 3:b.offset + 7].add(
-                    8.0 * Gd.T @ b.inertia(params, dtype) @ Gd @ p)
+                p = jnp.reshape(q, (nb, size))[:, 3:]
+                Gd = rot.g_matrix(jnp.reshape(q_dot, (nb, size))[:, 3:])
+                w = jnp.sum(Gd * p[:, None, :], axis=2)  # G_dot p, (nb, 3)
+                Jw = jnp.sum(J * w[:, None, :], axis=2)
+                parts.append(8.0 * jnp.sum(Gd * Jw[:, :, None], axis=1))
+            else:
+                parts.append(jnp.zeros((nb, 1), dtype))
+            Q = jnp.concatenate([jnp.asarray(x, dtype) for x in parts], axis=1).reshape(-1)
         coords = self._body_states(q)
         rates = {id(b): (jnp.zeros_like(coords[id(b)]) if b.is_ground else b.coordinates(q_dot))
                  for b in (self.ground, *self._bodies)}
@@ -838,11 +943,11 @@ def _inertia(value, kind, name):
     if arr is not None and arr.shape == ():
         arr = np.full(3, float(arr))
     if arr is not None and arr.shape == (3,):
-        return lambda params, dtype: jnp.diag(jnp.asarray(arr, dtype))
+        return lambda params, dtype: np.diag(np.asarray(arr, dtype))
     if arr is not None and arr.shape == (3, 3):
         if not np.allclose(arr, arr.T):
             raise ValueError(f"{what} must be symmetric, got {arr}")
-        return lambda params, dtype: jnp.asarray(arr, dtype)
+        return lambda params, dtype: np.asarray(arr, dtype)
     resolve = vector(value, 3, what)
     return lambda params, dtype: jnp.diag(resolve(params, dtype))
 

@@ -42,6 +42,7 @@ from ._assembly import (
     check_bodies,
     driver_function,
     driver_value,
+    geometric_joint,
     label,
     point_force,
     scalar,
@@ -104,13 +105,13 @@ def ground(body, x=0.0, y=0.0, theta=0.0) -> Joint:
     """
     _moving("ground", body)
     rx, ry, rt = scalar(x, "ground: x"), scalar(y, "ground: y"), scalar(theta, "ground: theta")
+    return geometric_joint(label("ground", body), (body,), _ground_rows, (rx, ry, rt),
+                           ("x", "y", "theta"), "planar")
 
-    def fn(coords, t, params, dtype):
-        (qb,) = coords
-        target = jnp.stack([rx(params, dtype), ry(params, dtype), rt(params, dtype)])
-        return qb - target
 
-    return Joint(label("ground", body), (body,), 3, fn, ("x", "y", "theta"), "planar")
+def _ground_rows(coords, geo, dtype):
+    (qb,) = coords
+    return qb - jnp.stack([jnp.asarray(v, dtype) for v in geo])
 
 
 def revolute(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0)) -> Joint:
@@ -121,14 +122,13 @@ def revolute(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0)) -> Joint:
     """
     check_bodies("revolute", "planar", body_i, body_j)
     ri, rj = vector(s_i, 2, "revolute: s_i"), vector(s_j, 2, "revolute: s_j")
+    return geometric_joint(label("revolute", body_i, body_j), (body_i, body_j), _revolute_rows,
+                           (ri, rj), ("x", "y"), "planar", ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        return point(qi, ri(params, dtype)) - point(qj, rj(params, dtype))
 
-    return Joint(label("revolute", body_i, body_j), (body_i, body_j), 2, fn, ("x", "y"),
-                 "planar",
-                 points=((body_i, ri), (body_j, rj)))
+def _revolute_rows(coords, geo, dtype):
+    (qi, qj), (si, sj) = coords, geo
+    return point(qi, si) - point(qj, sj)
 
 
 def translational(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0),
@@ -143,16 +143,16 @@ def translational(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0
     ri, rj = vector(s_i, 2, "translational: s_i"), vector(s_j, 2, "translational: s_j")
     u = unit_vector(axis_i, 2, "translational: axis_i")
     a0 = scalar(angle, "translational: angle")
+    return geometric_joint(label("translational", body_i, body_j), (body_i, body_j),
+                           _translational_rows, (ri, rj, u, a0), ("normal", "angle"), "planar",
+                           ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        n = _rotate(qi, _normal_local(u(params, dtype)))
-        return jnp.stack([n @ d, qj[2] - qi[2] - a0(params, dtype)])
 
-    return Joint(label("translational", body_i, body_j), (body_i, body_j), 2, fn,
-                 ("normal", "angle"), "planar",
-                 points=((body_i, ri), (body_j, rj)))
+def _translational_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, u, a0) = coords, geo
+    d = point(qj, sj) - point(qi, si)
+    n = _rotate(qi, _normal_local(u))
+    return jnp.stack([n @ d, qj[2] - qi[2] - a0])
 
 
 def distance(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), length=1.0) -> Joint:
@@ -161,29 +161,17 @@ def distance(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), length=1.0) -> Join
     One row; the squared form is smooth everywhere, but its gradient vanishes where the two
     points coincide, so it suits lengths well above zero.
     """
-    def length_of():
-        L = scalar(length, "distance: length")
-        return lambda t, params, dtype: L(params, dtype)
+    check_bodies("distance", "planar", body_i, body_j)
+    ri, rj = vector(s_i, 2, "distance: s_i"), vector(s_j, 2, "distance: s_j")
+    L = scalar(length, "distance: length")
+    return geometric_joint(label("distance", body_i, body_j), (body_i, body_j), _distance_rows,
+                           (ri, rj, L), ("length",), "planar", ((body_i, ri), (body_j, rj)))
 
-    return _distance_joint("distance", body_i, body_j, s_i, s_j, length_of, "length")
 
-
-def _distance_joint(kind, body_i, body_j, s_i, s_j, length_of, row):
-    """One row ``|P_j - P_i|^2 - length_at(t, params, dtype)^2``, shared by the distance
-    constraint (a fixed length) and the distance driver (a length in time); ``length_of()``
-    checks the length argument and returns ``length_at``."""
-    check_bodies(kind, "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, f"{kind}: s_i"), vector(s_j, 2, f"{kind}: s_j")
-    length_at = length_of()
-
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        ell = length_at(t, params, dtype)
-        return jnp.stack([d @ d - ell * ell])
-
-    return Joint(label(kind, body_i, body_j), (body_i, body_j), 1, fn, (row,), "planar",
-                 points=((body_i, ri), (body_j, rj)))
+def _distance_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, ell) = coords, geo
+    d = point(qj, sj) - point(qi, si)
+    return jnp.stack([d @ d - ell * ell])
 
 
 def point_on_line(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0)) -> Joint:
@@ -192,16 +180,15 @@ def point_on_line(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0
     check_bodies("point_on_line", "planar", body_i, body_j)
     ri, rj = vector(s_i, 2, "point_on_line: s_i"), vector(s_j, 2, "point_on_line: s_j")
     u = unit_vector(axis_i, 2, "point_on_line: axis_i")
+    return geometric_joint(label("point_on_line", body_i, body_j), (body_i, body_j),
+                           _point_on_line_rows, (ri, rj, u), ("normal",), "planar",
+                           ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        n = _rotate(qi, _normal_local(u(params, dtype)))
-        return jnp.stack([n @ d])
 
-    return Joint(label("point_on_line", body_i, body_j), (body_i, body_j), 1, fn, ("normal",),
-                 "planar",
-                 points=((body_i, ri), (body_j, rj)))
+def _point_on_line_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, u) = coords, geo
+    d = point(qj, sj) - point(qi, si)
+    return jnp.stack([_rotate(qi, _normal_local(u)) @ d])
 
 
 def angle_driver(body, f) -> Joint:
@@ -246,11 +233,19 @@ def coordinate_driver(body, coordinate, f) -> Joint:
 
 def distance_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), f=1.0) -> Joint:
     """Distance driver (a linear actuator between two pins): ``|P_j - P_i|^2 - f(t)^2``."""
-    def length_of():
-        g = driver_function(f, "distance_driver")
-        return lambda t, params, dtype: driver_value(g, t, params, dtype)
+    check_bodies("distance_driver", "planar", body_i, body_j)
+    ri = vector(s_i, 2, "distance_driver: s_i")
+    rj = vector(s_j, 2, "distance_driver: s_j")
+    g = driver_function(f, "distance_driver")
 
-    return _distance_joint("distance_driver", body_i, body_j, s_i, s_j, length_of, "driver")
+    def fn(coords, t, params, dtype):
+        qi, qj = coords
+        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
+        ell = driver_value(g, t, params, dtype)
+        return jnp.stack([d @ d - ell * ell])
+
+    return Joint(label("distance_driver", body_i, body_j), (body_i, body_j), 1, fn, ("driver",),
+                 "planar", points=((body_i, ri), (body_j, rj)))
 
 
 def translation_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0),

@@ -50,6 +50,7 @@ from ._assembly import (
     check_bodies,
     driver_function,
     driver_value,
+    geometric_joint,
     label,
     point_force,
     scalar,
@@ -134,7 +135,7 @@ def _basis_resolver(axis, what):
         h1 = np.cross(u, np.eye(3)[k])
         h1 = h1 / np.linalg.norm(h1)
         h2 = np.cross(u, h1)
-        return lambda params, dtype: tuple(jnp.asarray(v, dtype) for v in (u, h1, h2))
+        return lambda params, dtype: tuple(np.asarray(v, dtype) for v in (u, h1, h2))
     resolve = unit_vector(axis, 3, what)
 
     def basis(params, dtype):
@@ -160,14 +161,13 @@ def spherical(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0)) -> Joint
     """Spherical (ball) joint: points ``s_i`` of body i and ``s_j`` of body j coincide,
     ``P_i - P_j`` (3 rows)."""
     ri, rj = _pair("spherical", body_i, body_j, s_i, s_j)
+    return geometric_joint(label("spherical", body_i, body_j), (body_i, body_j), _spherical_rows,
+                           (ri, rj), ("x", "y", "z"), "spatial", ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        return point(qi, ri(params, dtype)) - point(qj, rj(params, dtype))
 
-    return Joint(label("spherical", body_i, body_j), (body_i, body_j), 3, fn, ("x", "y", "z"),
-                 "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+def _spherical_rows(coords, geo, dtype):
+    (qi, qj), (si, sj) = coords, geo
+    return point(qi, si) - point(qj, sj)
 
 
 def revolute(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i=_Z,
@@ -179,18 +179,18 @@ def revolute(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i=_Z
     bi = _basis_resolver(axis_i, "revolute: axis_i")
     bj = _basis_resolver(axis_i if axis_j is None else axis_j, "revolute: axis_j")
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        _, h1, h2 = bi(params, dtype)
-        uj = direction(qj, bj(params, dtype)[0])
-        Ai = _matrix(qi)
-        pos = point(qi, ri(params, dtype)) - point(qj, rj(params, dtype))
-        axis_rows = jnp.stack([_dot(_apply(Ai, h1), uj), _dot(_apply(Ai, h2), uj)])
-        return jnp.concatenate([pos, axis_rows])
+    return geometric_joint(label("revolute", body_i, body_j), (body_i, body_j), _revolute_rows,
+                           (ri, rj, bi, bj), ("x", "y", "z", "axis1", "axis2"), "spatial",
+                           ((body_i, ri), (body_j, rj)))
 
-    return Joint(label("revolute", body_i, body_j), (body_i, body_j), 5, fn,
-                 ("x", "y", "z", "axis1", "axis2"), "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+
+def _revolute_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, (_, h1, h2), (uj_local, _, _)) = coords, geo
+    uj = direction(qj, uj_local)
+    Ai = _matrix(qi)
+    pos = point(qi, si) - point(qj, sj)
+    axis_rows = jnp.stack([_dot(_apply(Ai, h1), uj), _dot(_apply(Ai, h2), uj)])
+    return jnp.concatenate([pos, axis_rows])
 
 
 def universal(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i=(1.0, 0.0, 0.0),
@@ -201,15 +201,16 @@ def universal(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i=(
     ui = unit_vector(axis_i, 3, "universal: axis_i")
     uj = unit_vector(axis_j, 3, "universal: axis_j")
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        pos = point(qi, ri(params, dtype)) - point(qj, rj(params, dtype))
-        dot = _dot(direction(qi, ui(params, dtype)), direction(qj, uj(params, dtype)))
-        return jnp.concatenate([pos, jnp.stack([dot])])
+    return geometric_joint(label("universal", body_i, body_j), (body_i, body_j),
+                           _universal_rows, (ri, rj, ui, uj), ("x", "y", "z", "cross"),
+                           "spatial", ((body_i, ri), (body_j, rj)))
 
-    return Joint(label("universal", body_i, body_j), (body_i, body_j), 4, fn,
-                 ("x", "y", "z", "cross"), "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+
+def _universal_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, ui, uj) = coords, geo
+    pos = point(qi, si) - point(qj, sj)
+    dot = _dot(direction(qi, ui), direction(qj, uj))
+    return jnp.concatenate([pos, jnp.stack([dot])])
 
 
 def _cylinder_rows(qi, qj, Pi, Pj, h1, h2, uj):
@@ -228,17 +229,17 @@ def cylindrical(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i
     bi = _basis_resolver(axis_i, "cylindrical: axis_i")
     bj = _basis_resolver(axis_i if axis_j is None else axis_j, "cylindrical: axis_j")
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        _, h1, h2 = bi(params, dtype)
-        uj = direction(qj, bj(params, dtype)[0])
-        rows, _ = _cylinder_rows(qi, qj, point(qi, ri(params, dtype)),
-                                 point(qj, rj(params, dtype)), h1, h2, uj)
-        return jnp.stack(rows)
+    return geometric_joint(label("cylindrical", body_i, body_j), (body_i, body_j),
+                           _cylindrical_rows, (ri, rj, bi, bj),
+                           ("axis1", "axis2", "line1", "line2"), "spatial",
+                           ((body_i, ri), (body_j, rj)))
 
-    return Joint(label("cylindrical", body_i, body_j), (body_i, body_j), 4, fn,
-                 ("axis1", "axis2", "line1", "line2"), "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+
+def _cylindrical_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, (_, h1, h2), (uj_local, _, _)) = coords, geo
+    rows, _ = _cylinder_rows(qi, qj, point(qi, si), point(qj, sj), h1, h2,
+                             direction(qj, uj_local))
+    return jnp.stack(rows)
 
 
 def translational(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis_i=_Z,
@@ -252,23 +253,22 @@ def translational(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), axis
     ri, rj = _pair("translational", body_i, body_j, s_i, s_j)
     bi = _basis_resolver(axis_i, "translational: axis_i")
     bj = _basis_resolver(axis_i if axis_j is None else axis_j, "translational: axis_j")
-    fi = None if ref_i is None else unit_vector(ref_i, 3, "translational: ref_i")
-    fj = None if ref_j is None else unit_vector(ref_j, 3, "translational: ref_j")
+    # the twist row's vectors: ref_i (default h1_i) and ref_j (default h2_j)
+    fi = (lambda params, dtype: bi(params, dtype)[1]) if ref_i is None else \
+        unit_vector(ref_i, 3, "translational: ref_i")
+    fj = (lambda params, dtype: bj(params, dtype)[2]) if ref_j is None else \
+        unit_vector(ref_j, 3, "translational: ref_j")
+    return geometric_joint(label("translational", body_i, body_j), (body_i, body_j),
+                           _translational_rows, (ri, rj, bi, bj, fi, fj),
+                           ("axis1", "axis2", "line1", "line2", "twist"), "spatial",
+                           ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        _, h1, h2 = bi(params, dtype)
-        uj_local, _, h2j = bj(params, dtype)
-        uj = direction(qj, uj_local)
-        rows, Ai = _cylinder_rows(qi, qj, point(qi, ri(params, dtype)),
-                                  point(qj, rj(params, dtype)), h1, h2, uj)
-        a = _apply(Ai, h1 if fi is None else fi(params, dtype))
-        b = direction(qj, h2j if fj is None else fj(params, dtype))
-        return jnp.stack(rows + [_dot(a, b)])
 
-    return Joint(label("translational", body_i, body_j), (body_i, body_j), 5, fn,
-                 ("axis1", "axis2", "line1", "line2", "twist"), "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+def _translational_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, (_, h1, h2), (uj_local, _, _), fi, fj) = coords, geo
+    rows, Ai = _cylinder_rows(qi, qj, point(qi, si), point(qj, sj), h1, h2,
+                              direction(qj, uj_local))
+    return jnp.stack(rows + [_dot(_apply(Ai, fi), direction(qj, fj))])
 
 
 def distance(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), length=1.0) -> Joint:
@@ -276,16 +276,14 @@ def distance(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), length=1.
     ``|P_j - P_i|^2 - length^2`` (one row)."""
     ri, rj = _pair("distance", body_i, body_j, s_i, s_j)
     L = scalar(length, "distance: length")
+    return geometric_joint(label("distance", body_i, body_j), (body_i, body_j), _distance_rows,
+                           (ri, rj, L), ("length",), "spatial", ((body_i, ri), (body_j, rj)))
 
-    def fn(coords, t, params, dtype):
-        qi, qj = coords
-        d = point(qj, rj(params, dtype)) - point(qi, ri(params, dtype))
-        ell = L(params, dtype)
-        return jnp.stack([_dot(d, d) - ell * ell])
 
-    return Joint(label("distance", body_i, body_j), (body_i, body_j), 1, fn, ("length",),
-                 "spatial",
-                 points=((body_i, ri), (body_j, rj)))
+def _distance_rows(coords, geo, dtype):
+    (qi, qj), (si, sj, ell) = coords, geo
+    d = point(qj, sj) - point(qi, si)
+    return jnp.stack([_dot(d, d) - ell * ell])
 
 
 def ground(body, r=(0.0, 0.0, 0.0), p=(1.0, 0.0, 0.0, 0.0)) -> Joint:
@@ -295,16 +293,15 @@ def ground(body, r=(0.0, 0.0, 0.0), p=(1.0, 0.0, 0.0, 0.0)) -> Joint:
     _moving("ground", body)
     rr = vector(r, 3, "ground: r")
     pp = unit_vector(p, 4, "ground: p")
+    return geometric_joint(label("ground", body), (body,), _ground_rows, (rr, pp),
+                           ("x", "y", "z", "e1", "e2", "e3"), "spatial")
 
-    def fn(coords, t, params, dtype):
-        (fb,) = coords
-        qb = fb.q
-        rel = rot.compose_euler_parameters(rot.conjugate_euler_parameters(pp(params, dtype)),
-                                           qb[3:7])
-        return jnp.concatenate([qb[:3] - rr(params, dtype), rel[1:]])
 
-    return Joint(label("ground", body), (body,), 6, fn, ("x", "y", "z", "e1", "e2", "e3"),
-                 "spatial")
+def _ground_rows(coords, geo, dtype):
+    ((fb,), (r, p)) = coords, geo
+    qb = fb.q
+    rel = rot.compose_euler_parameters(rot.conjugate_euler_parameters(p), qb[3:7])
+    return jnp.concatenate([qb[:3] - r, rel[1:]])
 
 
 def coordinate_driver(body, coordinate, f) -> Joint:
