@@ -148,14 +148,20 @@ def _dot(eqn, vals, deps, n):
     # a constant operand's structure: its nonzeros; an unknown one: all ones
     ones = [np.ones(a.shape, np.float32) if v is None else (np.asarray(v) != 0).astype(np.float32)
             for a, v in zip((lhs_aval, rhs_aval), vals, strict=True)]
-    dn = ((tuple(lc), tuple(rc)), (tuple(lb), tuple(rb)))
-
-    def dot(x, y):
-        return jax.lax.dot_general(x, y, dn, preferred_element_type=np.float32)
-
-    dl = jax.vmap(dot, in_axes=(-1, None), out_axes=-1)(np.asarray(deps[0], np.float32), ones[1])
-    dr = jax.vmap(dot, in_axes=(None, -1), out_axes=-1)(ones[0], np.asarray(deps[1], np.float32))
-    return [(np.asarray(dl) > 0) | (np.asarray(dr) > 0)]
+    # as an einsum: contracted and batch axes share a letter, the coordinates' axis is "Z";
+    # the output holds the batch axes, then the free axes of lhs, then those of rhs
+    letters = iter("abcdefghijklmnopqrstuvwxyABCDEFGHIJKLMNOPQRSTUVWXY")
+    left = [next(letters) for _ in range(len(lhs_aval.shape))]
+    right = [next(letters) for _ in range(len(rhs_aval.shape))]
+    for a, b in zip(tuple(lc) + tuple(lb), tuple(rc) + tuple(rb), strict=True):
+        right[b] = left[a]
+    free_l = [left[a] for a in range(len(left)) if a not in lc and a not in lb]
+    free_r = [right[b] for b in range(len(right)) if b not in rc and b not in rb]
+    out = "".join([left[a] for a in lb] + free_l + free_r)
+    lhs, rhs = "".join(left), "".join(right)
+    dl = np.einsum(f"{lhs}Z,{rhs}->{out}Z", np.asarray(deps[0], np.float32), ones[1])
+    dr = np.einsum(f"{lhs},{rhs}Z->{out}Z", ones[0], np.asarray(deps[1], np.float32))
+    return [(dl > 0) | (dr > 0)]
 
 
 def _cumulative(eqn, dep, n):
@@ -201,6 +207,62 @@ def _eqn_deps(eqn, vals, deps, n):
     return _everything(deps, outs, n)
 
 
+_EXACT_BINARY = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "max": np.maximum,
+                 "min": np.minimum, "eq": np.equal, "ne": np.not_equal, "lt": np.less,
+                 "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal,
+                 "and": np.logical_and, "or": np.logical_or}
+# sin and cos too: NumPy and XLA may round them differently, but both give an exact zero at
+# the same inputs alone (sin at +-0; cos never), which is all a pattern reads from a value
+_EXACT_UNARY = {"neg": np.negative, "abs": np.abs, "sqrt": np.sqrt, "not": np.logical_not,
+                "sin": np.sin, "cos": np.cos}
+
+
+def _numpy_fold(eqn, vals):
+    """The outputs of an equation on constants, computed in NumPy for the common primitives
+    whose results NumPy gives as XLA does (arithmetic, comparisons, data movement), or None
+    for the others (those are bound in JAX): a JAX operation on concrete values compiles a
+    program the first time in a process."""
+    name, params = eqn.primitive.name, eqn.params
+    if len(eqn.outvars) != 1:
+        return None
+    out = eqn.outvars[0].aval
+    dtype = np.dtype(out.dtype)
+    x = [np.asarray(v) for v in vals]
+    if name in _EXACT_BINARY and len(x) == 2:
+        if dtype.kind in "iu" and name == "div":
+            return None
+        if name in ("and", "or") and dtype.kind != "b":
+            return None
+        r = _EXACT_BINARY[name](x[0], x[1])
+    elif name == "div" and dtype.kind == "f":
+        r = np.divide(x[0], x[1])
+    elif name in _EXACT_UNARY and len(x) == 1:
+        if name == "not" and dtype.kind != "b":
+            return None
+        r = _EXACT_UNARY[name](x[0])
+    elif name == "integer_pow":
+        r = np.power(x[0], params["y"]) if params["y"] >= 0 else None
+    elif name == "convert_element_type":
+        r = x[0]
+    elif name == "select_n" and len(x) == 3:
+        r = np.where(x[0], x[2], x[1])
+    elif name == "iota":
+        shape, axis = tuple(params["shape"]), params["dimension"]
+        keep = [1] * len(shape)
+        keep[axis] = shape[axis]
+        r = np.broadcast_to(np.arange(shape[axis]).reshape(keep), shape)
+    elif name in ("slice", "squeeze", "broadcast_in_dim", "transpose", "rev", "concatenate",
+                  "stack") or (name == "reshape" and params.get("dimensions") is None):
+        # the data movements of the dependency sets, on values with a unit trailing axis
+        r = _numpy_moved(name, params, [v[..., None] for v in x], out.shape)
+        r = None if r is None else r[..., 0]
+    else:
+        return None
+    if r is None or np.shape(r) != tuple(out.shape):
+        return None
+    return [np.asarray(r).astype(dtype)]
+
+
 def _has_subjaxprs(params):
     return bool(subjaxprs(params))
 
@@ -228,7 +290,7 @@ def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
         if (all(v is not None for v in vals) and not _has_subjaxprs(eqn.params)
                 and not eqn.effects):
             # constant folding: only constants go in, so nothing depends on q
-            out_vals = bind(eqn, vals)
+            out_vals = _numpy_fold(eqn, vals) or bind(eqn, vals)
             out_deps = [_zeros(v.aval, n) for v in eqn.outvars]
         else:
             out_deps = _eqn_deps(eqn, vals, deps, n)
