@@ -32,8 +32,13 @@ def staging() -> bool:
 
 def float_array(x, name="q"):
     """``x`` as a real floating JAX array; integers and booleans become the default float."""
-    if isinstance(x, np.ndarray) and x.dtype.kind in "USOcMm":  # strings, objects, complex
-        raise TypeError(f"{name} must be a real floating-point array, got dtype {x.dtype}")
+    if isinstance(x, list | tuple) and not is_traced(x):
+        x = np.asarray(x)
+    if isinstance(x, np.ndarray | np.generic):
+        if x.dtype.kind in "USOcMm":  # strings, objects, complex
+            raise TypeError(f"{name} must be a real floating-point array, got dtype {x.dtype}")
+        # device_put: jnp.asarray of a NumPy array compiles a small program per shape (jax 0.10)
+        x = jax.device_put(x)
     x = jnp.asarray(x)
     if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)
             or x.dtype == jnp.bool_):

@@ -574,6 +574,31 @@ class DegreesOfFreedom(NamedTuple):
 
 
 @_compile.kernel(static_argnames=("cons",))
+def _jacobian_jit(cons, q, t, params):
+    return cons.C_q(q, t, params)
+
+
+def dependent_rows(cons: Constraints, q, t, params) -> int:
+    """``degrees_of_freedom(cons, q, t, params).redundant`` for a concrete q, with the singular
+    values computed by NumPy on the host (XLA's SVD costs a fresh process about 0.3 s to
+    compile; this compiles C_q alone); -1 where C_q is not finite."""
+    q = coordinates(q)
+    J = np.asarray(_jacobian_jit(cons, q, time_scalar(t, q.dtype), params))
+    m, n = J.shape
+    if not m or not n:
+        return 0
+    if not np.all(np.isfinite(J)):
+        return -1
+    s = np.linalg.svd(J, compute_uv=False)
+    return int(m - np.sum(s > _rank_tolerance(m, n, J.dtype, None) * s[0]))
+
+
+def _rank_tolerance(m, n, dtype, rtol):
+    """The relative singular value below which :func:`degrees_of_freedom` counts no rank."""
+    return max(m, n) * float(jnp.finfo(dtype).eps) if rtol is None else rtol
+
+
+@_compile.kernel(static_argnames=("cons",))
 def _dof_jit(cons, q, t, params, rtol):
     J = cons.C_q(q, t, params)
     m, n = J.shape
@@ -583,8 +608,7 @@ def _dof_jit(cons, q, t, params, rtol):
         return DegreesOfFreedom(jnp.int32(n) - rank, rank, jnp.int32(m) - rank)
     finite = jnp.all(jnp.isfinite(J))
     s = jnp.linalg.svd(jnp.where(finite, J, 0.0), compute_uv=False)
-    tol = max(m, n) * jnp.finfo(J.dtype).eps if rtol is None else rtol
-    rank = jnp.sum(s > tol * s[0]).astype(jnp.int32)
+    rank = jnp.sum(s > _rank_tolerance(m, n, J.dtype, rtol) * s[0]).astype(jnp.int32)
     return DegreesOfFreedom(jnp.where(finite, n - rank, minus_one),
                             jnp.where(finite, rank, minus_one),
                             jnp.where(finite, m - rank, minus_one))

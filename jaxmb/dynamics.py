@@ -34,6 +34,7 @@ from ._status import DynamicsStatus
 from ._validation import (
     batch_of_coordinates,
     coordinates,
+    float_array,
     is_traced,
     like,
     nonnegative,
@@ -42,7 +43,7 @@ from ._validation import (
     time_scalar,
 )
 from .constraints import _arity as constraints_arity
-from .constraints import as_constraints, degrees_of_freedom
+from .constraints import as_constraints, dependent_rows
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
@@ -245,7 +246,8 @@ def _min_norm(A, b):
     return x, jnp.max(jnp.abs(A @ x - b)) <= 1e3 * A.shape[0] * eps * scale
 
 
-def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool = True):
+def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool = True,
+            unrolled: bool = True):
     """(q_ddot, lam, status) at one state: the saddle-point system solved by
     :func:`jaxmb.solvers.saddle_solve`, or (``redundant``) by augmented Lagrangian iterations
     (:func:`jaxmb.solvers.augmented_lagrangian_solve`: the accelerations, and the minimum-norm
@@ -256,7 +258,7 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
     + max|gamma|: far above what the iterations leave, far below what such a gamma gives.
     Without it (an integration's stages, off the constraints by the step's error, where the
     redundant rows need not agree) it says REDUNDANT unless the augmented mass matrix is
-    singular."""
+    singular. ``unrolled``: as for :func:`jaxmb.solvers.saddle_solve`."""
     cons = dyn.constraints
     n = q.shape[0]
     M = dyn.M(q, params)
@@ -280,7 +282,7 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
                                jnp.where(_rank_deficient(J), status, DynamicsStatus.OK),
                                DynamicsStatus.SINGULAR)
     else:
-        q_ddot, lam, singular = solvers.saddle_solve(M, J, Q, gamma)
+        q_ddot, lam, singular = solvers.saddle_solve(M, J, Q, gamma, unrolled)
         status = jnp.where(singular, DynamicsStatus.SINGULAR, DynamicsStatus.OK)
     status = jnp.where(finite & jnp.all(jnp.isfinite(q_ddot)) & jnp.all(jnp.isfinite(lam)),
                        status, DynamicsStatus.NONFINITE)
@@ -309,7 +311,7 @@ def _is_redundant(dyn, q, t, params, redundant) -> bool:
     if s.rank < s.m:  # more rows than coordinates among them
         return True
     if not is_traced(q, t, params):  # what the structure cannot show, the values can
-        extra = int(degrees_of_freedom(cons, q, t, params).redundant)
+        extra = dependent_rows(cons, q, t, params)
         if extra > 0:
             raise ValueError(
                 f"C_q of {cons.name} has {extra} dependent row(s) at q0 that its structure "
@@ -601,7 +603,8 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
 
     def f(t, y):
         q, q_dot = split(y)
-        q_ddot, _, status = _saddle(dyn, q, q_dot, t, params, redundant, classify=False)
+        q_ddot, _, status = _saddle(dyn, q, q_dot, t, params, redundant, classify=False,
+                                    unrolled=mode.unrolled)
         bad = (status != DynamicsStatus.OK) & (status != DynamicsStatus.REDUNDANT)
         return jnp.concatenate([q_dot, q_ddot]), jnp.where(bad, status, 0)
 
@@ -632,7 +635,8 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
 
     def output(t, y):
         q, q_dot = split(y)
-        q_ddot, lam, status = _saddle(dyn, q, q_dot, t, params, redundant)
+        q_ddot, lam, status = _saddle(dyn, q, q_dot, t, params, redundant,
+                                      unrolled=mode.unrolled)
         c = cons(q, t, params).astype(q.dtype)
         cd = cons.C_dot(q, q_dot, t, params).astype(q.dtype)
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
@@ -716,15 +720,18 @@ class _Mode(NamedTuple):
 
     redundant: bool  # the saddle system by augmented Lagrangian iterations (minimum-norm lam)
     method: Any  # a Dopri5 or a GeneralizedAlpha
+    # the small saddle systems unrolled (simulate_batch: faster on many lanes) or by LAPACK
+    # (one trajectory: its first call is mostly compiling, and LAPACK compiles faster)
+    unrolled: bool = True
 
 
-def _mode(redundant, method) -> _Mode:
+def _mode(redundant, method, unrolled: bool = True) -> _Mode:
     """``method``: a method object (from :func:`method_of`)."""
     if redundant and isinstance(method, GeneralizedAlpha):
         raise ValueError("method='generalized-alpha' needs independent constraints (its "
                          "Newton iterations solve for every multiplier); redundant "
                          "constraints run with method='dopri5' and redundant=True")
-    return _Mode(bool(redundant), method)
+    return _Mode(bool(redundant), method, bool(unrolled))
 
 
 @kernel(static_argnames=("dyn", "mode"), options=TRAJECTORY_OPTIONS)
@@ -738,7 +745,7 @@ def _check(dyn, q0, q_dot0, times, rtol, atol, max_steps):
     dyn = _as_dynamics(dyn)
     q0 = coordinates(q0, "q0")
     q_dot0 = like(q_dot0, q0, "q_dot0")
-    times = jnp.asarray(times)
+    times = float_array(times, "times")
     if times.ndim != 1 or times.shape[0] < 1:
         raise ValueError(f"times must be a 1-D array of at least one time, got shape "
                          f"{times.shape}")
@@ -746,6 +753,12 @@ def _check(dyn, q0, q_dot0, times, rtol, atol, max_steps):
     if not (isinstance(rtol, (int, float)) and rtol > 0) and not is_traced(rtol):
         raise ValueError(f"rtol must be a number > 0, got {rtol!r}")
     return dyn, q0, q_dot0, times.astype(q0.dtype), positive_int(max_steps, "max_steps")
+
+
+def _first(times):
+    """times[0]; read on the host when concrete (indexing a JAX array compiles a program the
+    first time in a process)."""
+    return times[0] if is_traced(times) else np.asarray(times)[0]
 
 
 def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, method="dopri5",
@@ -807,9 +820,9 @@ def simulate(dyn: Dynamics, q0, q_dot0, times, params=None, *, method="dopri5",
     """
     method = method_of(method)
     dyn, q0, q_dot0, times, max_steps = _check(dyn, q0, q_dot0, times, rtol, atol, max_steps)
-    redundant = _is_redundant(dyn, q0, times[0], params, redundant)
-    return _simulate_jit(dyn, _mode(redundant, method), q0, q_dot0, times, params, rtol, atol,
-                         max_steps)
+    redundant = _is_redundant(dyn, q0, _first(times), params, redundant)
+    return _simulate_jit(dyn, _mode(redundant, method, unrolled=False), q0, q_dot0, times,
+                         params, rtol, atol, max_steps)
 
 
 @kernel(static_argnames=("dyn", "mode", "params_axis", "sequential"))
@@ -875,7 +888,7 @@ def simulate_batch(dyn: Dynamics, q0s, q_dot0s, times, params=None, *,
                                        rtol, atol, max_steps)
     params_axis = batch_params_axis(params, B, batch_params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params) if batch_params and B else params
-    mode = _mode(_is_redundant(dyn, q0s[0], times[0], p0, redundant) if B else
+    mode = _mode(_is_redundant(dyn, q0s[0], _first(times), p0, redundant) if B else
                  bool(redundant), method)
     args = (rtol, atol, max_steps, params_axis)
     if mesh is None or B == 0:

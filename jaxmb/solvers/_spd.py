@@ -108,14 +108,16 @@ def spd_solve(A, b):
     return jnp.where(singular, jnp.zeros_like(x), x), singular
 
 
-def saddle_solve(M, J, f, g):
+def saddle_solve(M, J, f, g, unrolled: bool = True):
     """(x, lam, singular) with M x + J^T lam = f and J x = g, for one lane's (n, n) symmetric
     M (positive semidefinite, as a mass matrix is) and (m, n) J, by the range space of the
     augmented M (see the module's docstring). ``singular``: M is singular on the tangent space
     {J v = 0} or J has dependent rows (or M is far from semidefinite, so that the augmented M
-    is not positive definite); then x = lam = 0."""
+    is not positive definite); then x = lam = 0. ``unrolled=False``, or n + m above
+    SADDLE_MAX: LAPACK's LU of the whole saddle matrix instead (one library call; faster to
+    compile, where the unrolled range-space solve is faster on many lanes at once)."""
     n, m = M.shape[0], J.shape[0]
-    if n + m > SADDLE_MAX:
+    if n + m > SADDLE_MAX or not unrolled:
         K = jnp.block([[M, J.T], [J, jnp.zeros((m, m), M.dtype)]])
         z, singular = lu_solve(K, jnp.concatenate([f, g]))
         return z[:n], z[n:], singular
