@@ -112,11 +112,16 @@ def test_generalized_alpha_in_simulate_batch_and_under_grad():
         return run(L).q[-1, 2]
 
     # the derivative of the discrete solution (its steps held fixed) is the motion's to the
-    # method's accuracy: against central differences of the method's own runs (whose steps
-    # change with L, so that their differences are noisy below h ~ 1e-3)
+    # method's accuracy (2e-4 here): against central differences of tight dopri5 runs (those of
+    # the method's own runs are noisy, as their steps change with L: 0.2856 to 0.2864 for
+    # h = 2e-2 to 5e-3, around a derivative of 0.28590)
+    def tight(L):
+        return jaxmb.simulate(m.dynamics, m.q0 * jnp.array([L, L, 1.0]), m.q_dot0, times,
+                              dict(m.params, L=L), rtol=1e-12, atol=1e-12).q[-1, 2]
+
     g = float(jax.grad(final_angle)(1.0))
-    h = 1e-2
-    fd = (final_angle(1.0 + h) - final_angle(1.0 - h)) / (2 * h)
+    h = 1e-4
+    fd = (tight(1.0 + h) - tight(1.0 - h)) / (2 * h)
     np.testing.assert_allclose(g, float(fd), rtol=1e-3)
 
 
