@@ -247,7 +247,7 @@ def _min_norm(A, b):
 
 
 def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool = True,
-            unrolled: bool = True):
+            unrolled: bool = True, jacobian: bool = False):
     """(q_ddot, lam, status) at one state: the saddle-point system solved by
     :func:`jaxmb.solvers.saddle_solve`, or (``redundant``) by augmented Lagrangian iterations
     (:func:`jaxmb.solvers.augmented_lagrangian_solve`: the accelerations, and the minimum-norm
@@ -258,13 +258,14 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
     + max|gamma|: far above what the iterations leave, far below what such a gamma gives.
     Without it (an integration's stages, off the constraints by the step's error, where the
     redundant rows need not agree) it says REDUNDANT unless the augmented mass matrix is
-    singular. ``unrolled``: as for :func:`jaxmb.solvers.saddle_solve`."""
+    singular. ``unrolled``: as for :func:`jaxmb.solvers.saddle_solve`. ``jacobian``: C_q at q
+    as a fourth result."""
     cons = dyn.constraints
     n = q.shape[0]
     M = dyn.M(q, params)
     Q = dyn.Q(q, q_dot, t, params)
     # the state's dtype sets the precision: float64 params must not promote float32 terms
-    J = cons.C_q(q, t, params).astype(q.dtype)
+    J = J_q = cons.C_q(q, t, params).astype(q.dtype)
     gamma = cons.acceleration_rhs(q, q_dot, t, params).astype(q.dtype)
     m = J.shape[0]
     finite = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(J)) & \
@@ -286,6 +287,8 @@ def _saddle(dyn: Dynamics, q, q_dot, t, params, redundant: bool, classify: bool 
         status = jnp.where(singular, DynamicsStatus.SINGULAR, DynamicsStatus.OK)
     status = jnp.where(finite & jnp.all(jnp.isfinite(q_ddot)) & jnp.all(jnp.isfinite(lam)),
                        status, DynamicsStatus.NONFINITE)
+    if jacobian:
+        return q_ddot, lam, status.astype(jnp.int32), J_q
     return q_ddot, lam, status.astype(jnp.int32)
 
 
@@ -460,12 +463,19 @@ def _min_norm_correction(J, r, redundant):
     return dq + solvers.damped_minimum_norm(J, r - jnp.sum(J * dq[None, :], axis=1))[0]
 
 
+def _velocity_residual(cons, J, q, q_dot, t, params):
+    """C_dot = C_q q_dot + C_t with C_q at hand: a jvp of C in t alone (nothing to compute
+    where C does not depend on t) in place of a second linearization of C (half the program
+    of a velocity projection, which a simulation compiles twice)."""
+    return jnp.sum(J * q_dot[None, :], axis=1) + cons.C_t(q, t, params).astype(q.dtype)
+
+
 def _velocity_projection(cons, q, q_dot, t, params, redundant=False):
     J = cons.C_q(q, t, params).astype(q.dtype)
     if not J.shape[0]:
         return q_dot
     return q_dot - _min_norm_correction(
-        J, cons.C_dot(q, q_dot, t, params).astype(q.dtype), redundant)
+        J, _velocity_residual(cons, J, q, q_dot, t, params), redundant)
 
 
 # --------------------------------------------------------------------------------------------
@@ -635,10 +645,10 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
 
     def output(t, y):
         q, q_dot = split(y)
-        q_ddot, lam, status = _saddle(dyn, q, q_dot, t, params, redundant,
-                                      unrolled=mode.unrolled)
+        q_ddot, lam, status, J = _saddle(dyn, q, q_dot, t, params, redundant,
+                                         unrolled=mode.unrolled, jacobian=True)
         c = cons(q, t, params).astype(q.dtype)
-        cd = cons.C_dot(q, q_dot, t, params).astype(q.dtype)
+        cd = _velocity_residual(cons, J, q, q_dot, t, params)
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
