@@ -7,6 +7,12 @@ median, the accepted steps and the final q (to check that two settings agree).
 
     python benchmarks/simulate_compile.py
     JAXMB_DISABLE=buffering python benchmarks/simulate_compile.py   # a speed device off
+    python benchmarks/simulate_compile.py --cache   # with the compilation cache: two processes
+
+With ``--cache`` each model runs in two processes in turn that share a new compilation cache
+(:func:`jaxmb.enable_compilation_cache`): the first fills it, the second starts from it;
+printed per model: both first calls (and the second's XLA compile time, which a cache hit
+leaves near zero).
 
 float64, 101 output times; the double pendulum over 10 s, the heavy top over 1 s, Andrews'
 squeezer (undriven, as the IVP test set has it) over 0.03 s, Bricard's mechanism (35
@@ -21,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 # model: (its keyword arguments, time span, simulate's options)
 MODELS = {"double_pendulum": ({}, 10.0, {}), "heavy_top": ({}, 1.0, {}),
@@ -40,6 +47,8 @@ jax.monitoring.register_event_duration_secs_listener(
     lambda e, d, **kw: compile_s.append(d) if e.endswith("backend_compile_duration") else None)
 name, T = sys.argv[1], float(sys.argv[3])
 kwargs, opts = json.loads(sys.argv[2]), json.loads(sys.argv[4])
+if len(sys.argv) > 5:
+    jaxmb.enable_compilation_cache(sys.argv[5])
 m = getattr(jaxmb.models, name)(**kwargs)
 times = np.linspace(0.0, T, 101)
 def run():
@@ -55,22 +64,38 @@ print(json.dumps(dict(first=first, xla=xla, warm=warm, steps=int(r.steps),
 """
 
 
+def _child(name, env, cache=None):
+    kwargs, T, opts = MODELS[name]
+    out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T),
+                          json.dumps(opts)] + ([cache] if cache else []),
+                         env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
+    parser.add_argument("--cache", action="store_true",
+                        help="two processes sharing a new compilation cache")
     args = parser.parse_args()
     env = dict(os.environ, JAXMB_NO_CACHE="1")
     env.pop("JAXMB_CACHE_DIR", None)
     print(f"JAXMB_DISABLE={os.environ.get('JAXMB_DISABLE', '')!r}")
+    if args.cache:
+        print("| model | first process: first call | second process: first call | its XLA "
+              "compile | steps |")
+        print("| --- | --: | --: | --: | --: |")
+        for name in args.models:
+            with tempfile.TemporaryDirectory() as cache:
+                a, b = _child(name, env, cache), _child(name, env, cache)
+            assert a["steps"] == b["steps"] and a["q_end"] == b["q_end"], (a, b)
+            print(f"| {name} | {a['first']:.2f} s | {b['first']:.2f} s | {b['xla']:.2f} s "
+                  f"| {b['steps']} |", flush=True)
+        return
     print("| model | first call | XLA compile | warm | steps | q(T)[:3] |")
     print("| --- | --: | --: | --: | --: | --- |")
     for name in args.models:
-        kwargs, T, opts = MODELS[name]
-        out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T),
-                              json.dumps(opts)],
-                             env=env,
-                             capture_output=True, text=True, check=True)
-        r = json.loads(out.stdout.strip().splitlines()[-1])
+        r = _child(name, env)
         q = ", ".join(f"{x:.12g}" for x in r["q_end"])
         print(f"| {name} | {r['first']:.2f} s | {r['xla']:.2f} s | {1e3 * r['warm']:.1f} ms "
               f"| {r['steps']} | {q} |", flush=True)

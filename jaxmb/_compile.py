@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import inspect
 import logging
 import os
 import threading
@@ -78,17 +79,24 @@ _KERNELS: list = []  # every kernel made, for clear_caches
 class _Kernel:
     """See :func:`kernel`."""
 
-    def __init__(self, fun, static_argnames, options):
+    def __init__(self, fun, static_argnames, options, export=None):
         self._fun = fun
         self._static = tuple(static_argnames)
         self._options = tuple(options)
+        self._export = export
+        self._signature = inspect.signature(fun) if export is not None else None
         self._plain = jax.jit(fun, static_argnames=self._static)
         self._with_options = {}  # sorted options -> jax.jit(fun, compiler_options=...)
         functools.update_wrapper(self, fun)
         _KERNELS.append(self)
 
     def __call__(self, *args, **kwargs):
-        options = {} if is_traced(args, kwargs) else compile_options(self._options)
+        traced = is_traced(args, kwargs)
+        options = {} if traced else compile_options(self._options)
+        if self._export is not None and not traced:
+            out = self._exported(args, kwargs, options)
+            if out is not None:
+                return out
         if not options:
             return self._plain(*args, **kwargs)
         key = tuple(sorted(options.items()))
@@ -108,6 +116,19 @@ class _Kernel:
                          self.__name__)
             return self._plain(*args, **kwargs)
 
+    def _exported(self, args, kwargs, options):
+        """The call through :mod:`jaxmb._export`, or None where that does not apply."""
+        from ._export import exported_call
+
+        named = self._signature.bind(*args, **kwargs).arguments
+        static = {k: named.pop(k) for k in self._static if k in named}
+        names = tuple(named)
+
+        def bound(*values):
+            return self._fun(**static, **dict(zip(names, values, strict=True)))
+
+        return exported_call(self.__name__, bound, static, dict(named), options, self._export)
+
     def lower(self, *args, **kwargs):
         """The program as ``jax.jit`` lowers it (without compiler options)."""
         return self._plain.lower(*args, **kwargs)
@@ -119,12 +140,15 @@ class _Kernel:
             jitted.clear_cache()
 
 
-def kernel(fun=None, *, static_argnames=(), options=MEASURED_OPTIONS):
+def kernel(fun=None, *, static_argnames=(), options=MEASURED_OPTIONS, export=None):
     """``jax.jit(fun, static_argnames=...)`` with :func:`compile_options` of ``options`` where
-    called from outside a transformation: the one way jaxmb compiles its programs."""
+    called from outside a transformation: the one way jaxmb compiles its programs. ``export``:
+    a key function for the ``export`` device (:mod:`jaxmb._export`), for kernels whose tracing
+    a new process should skip."""
     if fun is None:
-        return functools.partial(kernel, static_argnames=static_argnames, options=options)
-    return _Kernel(fun, static_argnames, options)
+        return functools.partial(kernel, static_argnames=static_argnames, options=options,
+                                 export=export)
+    return _Kernel(fun, static_argnames, options, export)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,7 +9,9 @@ docs/performance.md describes each, with the benchmark that shows what it pays
   fusion that reads them (``jaxmb/newton/_program.py``);
 - ``threads``: on a CPU, the chunks of a batch run on several host threads at once;
 - ``queue``: over several devices, lanes that refill themselves from a queue of guesses;
-- ``xla_options``: XLA compiler options measured to pay (where the compiler takes them).
+- ``xla_options``: XLA compiler options measured to pay (where the compiler takes them);
+- ``export``: with the compilation cache on, a simulation's traced program kept on disk, so
+  a new process skips tracing and lowering it (``jaxmb/_export.py``).
 
 The environment variable ``JAXMB_DISABLE`` turns devices off: a comma-separated list of these
 names, or ``all``. It is read at every call, so it can be switched in a running process; the
@@ -22,7 +24,7 @@ import os
 
 __all__ = ["DEVICES", "enabled"]
 
-DEVICES = ("buffering", "threads", "queue", "xla_options")
+DEVICES = ("buffering", "threads", "queue", "xla_options", "export")
 _ENV = "JAXMB_DISABLE"
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from . import solvers
 from ._compile import TRAJECTORY_OPTIONS, kernel
+from ._export import jaxpr_digest
 from ._integrate import Dopri5, GeneralizedAlpha, System, integrate, method_of
 from ._status import DynamicsStatus
 from ._validation import (
@@ -744,7 +745,32 @@ def _mode(redundant, method, unrolled: bool = True) -> _Mode:
     return _Mode(bool(redundant), method, bool(unrolled))
 
 
-@kernel(static_argnames=("dyn", "mode"), options=TRAJECTORY_OPTIONS)
+jax.export.register_namedtuple_serialization(Simulation, serialized_name="jaxmb.Simulation")
+
+
+def _export_key(static, named):
+    """What a simulation's program depends on beyond jaxmb (see :mod:`jaxmb._export`): the
+    traced programs of C, M and Q at the run's shapes, with their constants, and the mode."""
+    dyn, mode = static["dyn"], static["mode"]
+    cons = dyn.constraints
+    q0, params = named["q0"], named["params"]
+
+    def struct(x):
+        return jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x),
+                                    weak_type=bool(getattr(x, "weak_type", False)))
+
+    q, p = struct(q0), jax.tree_util.tree_map(struct, params)
+    t = jax.ShapeDtypeStruct((), q.dtype)
+    programs = (solvers.program(cons, q, t, p),
+                jax.make_jaxpr(lambda q_, p_: dyn.M(q_, p_))(q, p),
+                jax.make_jaxpr(lambda q_, v_, t_, p_: dyn.Q(q_, v_, t_, p_))(q, q, t, p))
+    digests = [jaxpr_digest(j) for j in programs]
+    if None in digests:
+        return None
+    return digests, repr(mode), cons.jacobian
+
+
+@kernel(static_argnames=("dyn", "mode"), options=TRAJECTORY_OPTIONS, export=_export_key)
 def _simulate_jit(dyn, mode, q0, q_dot0, times, params, rtol, atol, max_steps):
     run = _differentiable(dyn, mode, jnp.asarray(rtol, q0.dtype),
                           jnp.asarray(atol, q0.dtype), max_steps)

@@ -215,3 +215,74 @@ def test_xla_options_change_no_simulation_under_xlas_default_pipeline():
     on, off = runs[""], runs["xla_options"]
     assert on[1:] == off[1:]
     np.testing.assert_allclose(np.asarray(on[0]), np.asarray(off[0]), rtol=0, atol=1e-11)
+
+
+_EXPORT_SCRIPT = r"""
+import json, os, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+import jaxmb
+import jaxmb.dynamics
+jaxmb.enable_compilation_cache(sys.argv[1])
+if sys.argv[2] == "second":  # the program must come from disk: tracing it would fail here
+    def untraceable(*args, **kwargs):
+        raise AssertionError("the simulation was traced again")
+    jaxmb.dynamics._run = untraceable
+
+
+def point_on_a_rod(length):
+    # the length only as a closed-over array: the programs of two lengths print the same
+    rod = np.array([length])
+    def C(q, t):
+        return jnp.stack([q @ q - jnp.sum(jnp.asarray(rod) ** 2)])
+    return jaxmb.Dynamics(C, lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
+
+
+m = jaxmb.models.pendulum()
+times = np.linspace(0.0, 1.0, 11)
+out = {}
+runs = [("pendulum", m.dynamics, m.q0, m.q_dot0, m.params)]
+if sys.argv[2] != "second":
+    runs += [(f"rod{L}", point_on_a_rod(L), np.array([L, 0.0]), np.zeros(2), None)
+             for L in (1.0, 2.0)]
+# the first process runs each model with the device off, then on (which exports it)
+for disable in (("export", "") if sys.argv[2] == "first" else ("",)):
+    os.environ["JAXMB_DISABLE"] = disable
+    for name, dyn, q0, q_dot0, params in runs:
+        s = jaxmb.simulate(dyn, q0, q_dot0, times, params, rtol=1e-9, atol=1e-9)
+        out[name + disable] = [np.asarray(s.q).tolist(), int(s.steps), int(s.rejected),
+                               np.asarray(s.status).tolist()]
+kept = os.path.join(sys.argv[1], "jaxmb-export")
+out["files"] = sorted(os.listdir(kept)) if os.path.isdir(kept) else []
+print(json.dumps(out))
+"""
+
+
+def _export_run(directory, what):
+    env = {k: v for k, v in os.environ.items() if k != "JAXMB_DISABLE"}
+    proc = subprocess.run([sys.executable, "-c", _EXPORT_SCRIPT, str(directory), what],
+                          env=env, capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_export_device_starts_a_new_process_from_disk_with_the_same_results(tmp_path):
+    """With the compilation cache on, a simulation's program is exported to disk: a second
+    process runs it without tracing it again (its tracing is made to fail there), with the
+    same steps, statuses and q as with the device off. Two functions that differ only in a
+    closed-over constant get programs of their own."""
+    first = _export_run(tmp_path, "first")
+    second = _export_run(tmp_path, "second")
+    assert len(first["files"]) == 3 and second["files"] == first["files"]
+    for name in ("pendulum", "rod1.0", "rod2.0"):
+        runs = [first[name + "export"], first[name]] + ([second[name]] if name == "pendulum"
+                                                        else [])
+        for r in runs[1:]:
+            assert r[1:] == runs[0][1:], name
+            np.testing.assert_allclose(np.asarray(r[0]), np.asarray(runs[0][0]), rtol=0,
+                                       atol=1e-12)
+    # the second rod swings from twice as far out: had it reused the first rod's program
+    # (the same text), it would have moved as the first
+    assert abs(first["rod2.0"][0][-1][0] - 2 * first["rod1.0"][0][-1][0]) > 1e-3
