@@ -11,7 +11,9 @@ docs/performance.md describes each, with the benchmark that shows what it pays
 - ``queue``: over several devices, lanes that refill themselves from a queue of guesses;
 - ``xla_options``: XLA compiler options measured to pay (where the compiler takes them);
 - ``export``: with the compilation cache on, a simulation's traced program kept on disk, so
-  a new process skips tracing and lowering it (``jaxmb/_export.py``).
+  a new process skips tracing and lowering it (``jaxmb/_export.py``);
+- ``replay``: while a simulation's program is traced, C's jaxpr (traced once) replayed for
+  every evaluation under jvp and vmap (``Constraints._replayed``).
 
 The environment variable ``JAXMB_DISABLE`` turns devices off: a comma-separated list of these
 names, or ``all``. It is read at every call, so it can be switched in a running process; the
@@ -24,7 +26,7 @@ import os
 
 __all__ = ["DEVICES", "enabled"]
 
-DEVICES = ("buffering", "threads", "queue", "xla_options", "export")
+DEVICES = ("buffering", "threads", "queue", "xla_options", "export", "replay")
 _ENV = "JAXMB_DISABLE"
 
 

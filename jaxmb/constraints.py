@@ -20,13 +20,16 @@ raise under ``jit``; :meth:`Constraints.check` looks for them eagerly.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
 import math
+import threading
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.extend.core as jcore
 import jax.numpy as jnp
 import numpy as np
 
@@ -213,7 +216,32 @@ class Constraints:
             f"(q, t): define it as fn(q, t, params), or pass params=None")
 
     def _call(self, q, t, params):
-        """fn(q, t[, params]) as a 1-D floating array, with structural checks (trace time)."""
+        """fn(q, t[, params]) as a 1-D floating array, with structural checks (trace time);
+        within :func:`replaying`, under a trace, the jaxpr of fn at these shapes replayed."""
+        if getattr(_REPLAY, "depth", 0) and not getattr(_REPLAY, "tracing", False) and \
+                is_traced(q, t, params):
+            out = self._replayed(q, t, params)
+            if out is not None:
+                return out
+        return self._direct(q, t, params)
+
+    def _replayed(self, q, t, params):
+        """fn's jaxpr at the shapes of (q, t, params), traced once (``solvers.program``) and
+        evaluated on them: binding its primitives costs a trace far less than running fn
+        (jnp's wrappers, indexing), and a simulation traces C some twenty times under jvp
+        and vmap. None where the jaxpr closes over a tracer of another trace."""
+        from . import solvers  # (solvers imports this module)
+
+        _REPLAY.tracing = True
+        try:
+            closed = solvers.program(self, q, t, params)
+        finally:
+            _REPLAY.tracing = False
+        if any(isinstance(c, jax.core.Tracer) for c in closed.consts):
+            return None
+        return jcore.jaxpr_as_fun(closed)(*jax.tree_util.tree_leaves((q, t, params)))[0]
+
+    def _direct(self, q, t, params):
         if jnp.ndim(q) != 1:
             raise ValueError(f"q must be a 1-D array of shape (n,), got shape {jnp.shape(q)}")
         self._check_arguments(params)
@@ -571,6 +599,21 @@ class DegreesOfFreedom(NamedTuple):
             return f"{np.size(self.dof)} configurations: dof {np.asarray(self.dof).tolist()}."
         return (f"{int(self.dof)} degree(s) of freedom: rank {int(self.rank)}, "
                 f"{int(self.redundant)} redundant equation(s).")
+
+
+_REPLAY = threading.local()  # depth: within replaying(); tracing: inside solvers.program
+
+
+@contextlib.contextmanager
+def replaying():
+    """Within: constraint functions called under a trace are replayed from their jaxprs (see
+    ``Constraints._replayed``); what a simulation's program enters (the ``replay`` device)."""
+    depth = getattr(_REPLAY, "depth", 0)
+    _REPLAY.depth = depth + 1
+    try:
+        yield
+    finally:
+        _REPLAY.depth = depth
 
 
 @_compile.kernel(static_argnames=("cons",))

@@ -19,6 +19,7 @@ adaptive Runge-Kutta pair, projecting onto the constraints after every step.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -27,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import solvers
+from . import _speed, solvers
 from ._compile import TRAJECTORY_OPTIONS, kernel
 from ._export import jaxpr_digest
 from ._integrate import Dopri5, GeneralizedAlpha, System, integrate, method_of
@@ -44,7 +45,7 @@ from ._validation import (
     time_scalar,
 )
 from .constraints import _arity as constraints_arity
-from .constraints import as_constraints, dependent_rows
+from .constraints import as_constraints, dependent_rows, replaying
 from .newton._kernel import Options, init_state, resolve_tolerances, run_lanes
 from .newton._sharding import BATCH_AXIS, batch_params_axis, pad_lanes, resolve_devices
 from .newton._solve import solve
@@ -653,8 +654,9 @@ def _run(dyn, mode: _Mode, q0, q_dot0, times, params, rtol, atol, max_steps):
         norm = (lambda v: jnp.max(jnp.abs(v))) if c.size else (lambda v: jnp.zeros((), v.dtype))
         return q, q_dot, q_ddot, lam, status, norm(c), norm(cd)
 
-    out = integrate(mode.method, System(f, n, m, residual), project, output,
-                    jnp.concatenate([q0, q_dot0]), times, rtol, atol, max_steps)
+    with replaying() if mode.replay else contextlib.nullcontext():
+        out = integrate(mode.method, System(f, n, m, residual), project, output,
+                        jnp.concatenate([q0, q_dot0]), times, rtol, atol, max_steps)
     q, q_dot, q_ddot, lam, status, drift, drift_v = out.outputs
     failure = out.status
     reached = out.reached
@@ -734,15 +736,18 @@ class _Mode(NamedTuple):
     # the small saddle systems unrolled (simulate_batch: faster on many lanes) or by LAPACK
     # (one trajectory: its first call is mostly compiling, and LAPACK compiles faster)
     unrolled: bool = True
+    replay: bool = True  # the replay speed device (C's jaxpr replayed while tracing)
 
 
 def _mode(redundant, method, unrolled: bool = True) -> _Mode:
-    """``method``: a method object (from :func:`method_of`)."""
+    """``method``: a method object (from :func:`method_of`); the replay device as
+    ``JAXMB_DISABLE`` says now (part of the kernels' static arguments, so both settings'
+    programs are kept apart)."""
     if redundant and isinstance(method, GeneralizedAlpha):
         raise ValueError("method='generalized-alpha' needs independent constraints (its "
                          "Newton iterations solve for every multiplier); redundant "
                          "constraints run with method='dopri5' and redundant=True")
-    return _Mode(bool(redundant), method, bool(unrolled))
+    return _Mode(bool(redundant), method, bool(unrolled), _speed.enabled("replay"))
 
 
 jax.export.register_namedtuple_serialization(Simulation, serialized_name="jaxmb.Simulation")

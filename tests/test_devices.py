@@ -286,3 +286,31 @@ def test_export_device_starts_a_new_process_from_disk_with_the_same_results(tmp_
     # the second rod swings from twice as far out: had it reused the first rod's program
     # (the same text), it would have moved as the first
     assert abs(first["rod2.0"][0][-1][0] - 2 * first["rod1.0"][0][-1][0]) > 1e-3
+
+
+@jax.custom_jvp
+def _square(x):
+    return x * x
+
+
+_square.defjvp(lambda primals, tangents: (primals[0] ** 2, 2.0 * primals[0] * tangents[0]))
+
+
+@jax.jit
+def _radius2(q):
+    return _square(q[0]) + _square(q[1])
+
+
+def test_replay_gives_the_same_simulation(monkeypatch):
+    """C's jaxpr replayed (a nested jit and a custom derivative rule in it) against C itself
+    while the simulation is traced: the same steps, statuses and q; the programs of the two
+    settings are kept apart (the device is part of the kernel's static arguments)."""
+    dyn = jaxmb.Dynamics(lambda q, t: jnp.stack([_radius2(q) - 1.0]),
+                         lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
+    times = np.linspace(0.0, 1.0, 11)
+    on, off = _both(monkeypatch, "replay", lambda: jaxmb.simulate(
+        dyn, np.array([1.0, 0.0]), np.zeros(2), times, rtol=1e-9, atol=1e-9))
+    np.testing.assert_array_equal(np.asarray(on.status), np.asarray(off.status))
+    assert (int(on.steps), int(on.rejected)) == (int(off.steps), int(off.rejected))
+    np.testing.assert_allclose(np.asarray(on.q), np.asarray(off.q), rtol=0, atol=1e-12)
+    assert np.asarray(on.ok).all() and abs(float(on.q[-1, 0])) < 1.0

@@ -116,7 +116,7 @@ def _program(cons, tree, avals):
     q, t, params = jax.tree_util.tree_unflatten(
         tree, [jax.ShapeDtypeStruct(shape, dtype, weak_type=weak)
                for shape, dtype, weak in avals])
-    return jax.make_jaxpr(lambda q_, t_, p_: cons._call(q_, t_, p_))(q, t, params)
+    return jax.make_jaxpr(lambda q_, t_, p_: cons._direct(q_, t_, p_))(q, t, params)
 
 
 @per_function(_identity)
