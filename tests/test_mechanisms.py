@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 import jaxmb
 from jaxmb import models
 from jaxmb import rotations as rot
-from jaxmb.mechanisms import Mechanism, param, planar, spatial
+from jaxmb.mechanisms import Mechanism, geometric_joint, param, planar, spatial
 
 ROUNDING = 1e-14
 
@@ -425,3 +425,89 @@ def test_structural_errors():
         b.constraints(np.zeros(3), 0.0)
     with pytest.raises(ValueError, match="has no entry 'L'"):
         b.constraints(np.zeros(3), 0.0, {"M": 1.0})
+
+
+def _joint_by_joint(mech, q, t, params):
+    """C of a mechanism evaluated one joint at a time from each joint's own fn (no blocks)."""
+    from jaxmb.mechanisms._assembly import as_frame
+
+    q = jnp.asarray(q)
+    rows = []
+    for j in mech.joints:
+        coords = []
+        for b in j.bodies:
+            qb = b.coordinates(q)
+            coords.append(as_frame(qb) if mech.kind == "spatial" else qb)
+        rows.append(jnp.reshape(j.fn(tuple(coords), t, params, q.dtype), (-1,)))
+    if mech.kind == "spatial":
+        ps = jnp.reshape(q, (-1, 7))[:, 3:]
+        rows.append(jnp.sum(ps * ps, axis=1) - 1.0)
+    return jnp.concatenate(rows)
+
+
+def _mass_matrix_by_body(mech, q, params):
+    """M body by body: diag(m, m, I) planar; m I_3 and 4 G^T J G spatial (Haug)."""
+    blocks = []
+    for b in mech.bodies:
+        m = float(b.mass(params, np.float64))
+        if mech.kind == "planar":
+            blocks.append(np.diag([m, m, float(b.inertia(params, np.float64))]))
+        else:
+            G = np.asarray(rot.g_matrix(np.asarray(q)[b.offset + 3:b.offset + 7]))
+            J = np.asarray(b.inertia(params, np.float64))
+            block = np.zeros((7, 7))
+            block[:3, :3] = m * np.eye(3)
+            block[3:, 3:] = 4.0 * G.T @ J @ G
+            blocks.append(block)
+    n = sum(x.shape[0] for x in blocks)
+    M = np.zeros((n, n))
+    k = 0
+    for x in blocks:
+        M[k:k + x.shape[0], k:k + x.shape[0]] = x
+        k += x.shape[0]
+    return M
+
+
+@pytest.mark.parametrize("name", ["bricard", "flyball_governor", "slider_crank_built",
+                                  "n_four_bar", "spatial_slider_crank"])
+def test_vectorised_blocks_equal_the_joints_one_by_one(name, rng):
+    """A mechanism evaluates joints of one kind as one vectorised block; C equals each
+    joint's own equations stacked, M the body-by-body formula, at configurations off the
+    constraints; the ground keeps C_q's zeros (the pattern of a slide along its x axis)."""
+    model = getattr(jaxmb.models, name)()
+    mech = model.mechanism
+    blocks = jax.jit(lambda q: mech(q, 0.7, model.params))
+    one_by_one = jax.jit(lambda q: _joint_by_joint(mech, q, 0.7, model.params))
+    mass = jax.jit(lambda q: mech.mass_matrix(q, model.params))
+    for _ in range(3):
+        q = np.asarray(model.q0) + 0.3 * rng.normal(size=model.q0.shape)
+        np.testing.assert_allclose(np.asarray(blocks(q)), np.asarray(one_by_one(q)),
+                                   rtol=1e-13, atol=1e-13)
+        if mech.has_mass:
+            np.testing.assert_allclose(np.asarray(mass(q)),
+                                       _mass_matrix_by_body(mech, q, model.params),
+                                       rtol=1e-13, atol=1e-13)
+    if name == "slider_crank_built":  # translational(ground, slider) along x: no x3 in row 6
+        pattern = np.asarray(jaxmb.solvers.structure(mech.constraints, model.q0, 0.0,
+                                                     model.params).pattern)
+        assert not pattern[6, 6] and pattern[6, 7]
+
+
+def test_geometric_joints_made_by_hand_join_a_block():
+    """Joints a user makes with geometric_joint (one rows function, several joints) give the
+    equations they say."""
+    def rows(coords, geo, dtype):  # point s of body i at the height h (one row)
+        (qb,), (s, h) = coords, geo
+        return jnp.stack([planar.point(qb, s)[1] - h])
+
+    mech = Mechanism("planar")
+    a, b = mech.add_body("a"), mech.add_body("b")
+    for body, s, h in ((a, (0.5, 0.0), 1.0), (b, (0.0, 0.2), -2.0)):
+        mech.add(geometric_joint(f"height({body.name})", (body,), rows,
+                                 (lambda p, d, s=s: np.asarray(s, d),
+                                  lambda p, d, h=h: np.asarray(h, d)),
+                                 ("y",), "planar"))
+    q = np.array([0.1, 0.2, 0.3, -0.4, 0.5, 0.6])
+    want = [0.2 + 0.5 * np.sin(0.3) - 1.0, 0.5 + 0.2 * np.cos(0.6) + 2.0]
+    np.testing.assert_allclose(np.asarray(mech(q)), want, rtol=1e-14)
+    assert mech.joints[0].batch[0] is mech.joints[1].batch[0]

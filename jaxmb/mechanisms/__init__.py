@@ -25,6 +25,8 @@ from ._assembly import Body as Body
 from ._assembly import Joint as Joint
 from ._assembly import Mechanism as Mechanism
 from ._assembly import Param as Param
+from ._assembly import geometric_joint as geometric_joint
 from ._assembly import param as param
 
-__all__ = ["Body", "Joint", "Mechanism", "Param", "param", "planar", "spatial"]
+__all__ = ["Body", "Joint", "Mechanism", "Param", "geometric_joint", "param", "planar",
+           "spatial"]
