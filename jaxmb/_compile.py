@@ -229,6 +229,9 @@ def clear_caches() -> None:
         c.cache_clear()
     for c in _LRU_CACHES:
         c.cache_clear()
+    from ._export import forget_loaded
+
+    forget_loaded()
     jax.clear_caches()
 
 

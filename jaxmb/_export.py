@@ -33,12 +33,19 @@ import numpy as np
 from . import _speed
 from ._validation import staging
 
-__all__ = ["exported_call", "jaxpr_digest"]
+__all__ = ["exported_call", "forget_loaded", "jaxpr_digest"]
 
 logger = logging.getLogger("jaxmb")
 
 _LOADED: dict = {}  # key -> jax.jit(Exported.call) of this process
 _LOCK = threading.Lock()
+
+
+def forget_loaded() -> None:
+    """Let go of the exported programs this process has read or made (for clear_caches; the
+    files stay)."""
+    with _LOCK:
+        _LOADED.clear()
 
 
 @functools.cache
@@ -165,7 +172,7 @@ def _load_or_export(name, key, directory, fun, args, options):
             return None
         try:
             os.makedirs(directory, exist_ok=True)
-            tmp = f"{path}.{os.getpid()}.tmp"
+            tmp = f"{path}.{os.getpid()}-{threading.get_ident()}.tmp"
             with open(tmp, "wb") as f:
                 f.write(data)
             os.replace(tmp, path)
