@@ -8,11 +8,13 @@ median, the accepted steps and the final q (to check that two settings agree).
     python benchmarks/simulate_compile.py
     JAXMB_DISABLE=buffering python benchmarks/simulate_compile.py   # a speed device off
     python benchmarks/simulate_compile.py --cache   # with the compilation cache: two processes
+    python benchmarks/simulate_compile.py --lower   # tracing and lowering alone
 
 With ``--cache`` each model runs in two processes in turn that share a new compilation cache
 (:func:`jaxmb.enable_compilation_cache`): the first fills it, the second starts from it;
 printed per model: both first calls (and the second's XLA compile time, which a cache hit
-leaves near zero).
+leaves near zero). With ``--lower`` each model's simulation program is traced and lowered
+(``_simulate_jit.lower``, no compile) in three fresh processes; printed: the three times.
 
 float64, 101 output times; the double pendulum over 10 s, the heavy top over 1 s, Andrews'
 squeezer (undriven, as the IVP test set has it) over 0.03 s, Bricard's mechanism (35
@@ -64,9 +66,32 @@ print(json.dumps(dict(first=first, xla=xla, warm=warm, steps=int(r.steps),
 """
 
 
-def _child(name, env, cache=None):
+_LOWER_CHILD = r"""
+import json, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import jaxmb
+from jaxmb import dynamics as D
+name, T = sys.argv[1], float(sys.argv[3])
+kwargs, opts = json.loads(sys.argv[2]), json.loads(sys.argv[4])
+m = getattr(jaxmb.models, name)(**kwargs)
+times = np.linspace(0.0, T, 101)
+dyn = D._as_dynamics(m.dynamics)
+# what simulate does first (the structure of C_q, read once per function), then the program
+jaxmb.solvers.structure(dyn.constraints, np.asarray(m.q0), 0.0, m.params)
+mode = D._mode(opts.get("redundant", False), D.method_of(opts.get("method", "dopri5")),
+               unrolled=False)
+t0 = time.perf_counter()
+D._simulate_jit.lower(dyn, mode, np.asarray(m.q0), np.asarray(m.q_dot0), times, m.params,
+                      opts.get("rtol", 1e-8), opts.get("atol", 1e-10), 100_000)
+print(json.dumps(dict(lower=time.perf_counter() - t0)))
+"""
+
+
+def _child(name, env, cache=None, child=_CHILD):
     kwargs, T, opts = MODELS[name]
-    out = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(kwargs), repr(T),
+    out = subprocess.run([sys.executable, "-c", child, name, json.dumps(kwargs), repr(T),
                           json.dumps(opts)] + ([cache] if cache else []),
                          env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -77,10 +102,19 @@ def main():
     parser.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
     parser.add_argument("--cache", action="store_true",
                         help="two processes sharing a new compilation cache")
+    parser.add_argument("--lower", action="store_true",
+                        help="tracing and lowering alone, three fresh processes")
     args = parser.parse_args()
     env = dict(os.environ, JAXMB_NO_CACHE="1")
     env.pop("JAXMB_CACHE_DIR", None)
     print(f"JAXMB_DISABLE={os.environ.get('JAXMB_DISABLE', '')!r}")
+    if args.lower:
+        print("| model | trace and lower, three processes |")
+        print("| --- | --- |")
+        for name in args.models:
+            runs = [_child(name, env, child=_LOWER_CHILD)["lower"] for _ in range(3)]
+            print(f"| {name} | {', '.join(f'{x:.2f} s' for x in runs)} |", flush=True)
+        return
     if args.cache:
         print("| model | first process: first call | second process: first call | its XLA "
               "compile | steps |")
