@@ -330,6 +330,28 @@ def geometric_joint(name, bodies, rows, geometry, equation_names, kind, points=(
                  tuple(points), (rows, geometry))
 
 
+def distance_rows(point_fn):
+    """The rows function of a distance joint, ``|P_j - P_i|^2 - length^2``, for bodies whose
+    points ``point_fn(coords, s)`` gives (one per kind of body, made once, so that a kind's
+    distance joints form one block)."""
+    def rows(coords, geo, dtype):
+        (qi, qj), (si, sj, ell) = coords, geo
+        d = point_fn(qj, sj) - point_fn(qi, si)
+        return jnp.stack([jnp.sum(d * d) - ell * ell])
+
+    return rows
+
+
+def distance_joint(kind, rows, size, body_i, body_j, s_i, s_j, length) -> Joint:
+    """A distance joint (one row) between point ``s_i`` of body i and ``s_j`` of body j, for
+    the planar and spatial builders; ``rows`` from :func:`distance_rows`."""
+    check_bodies("distance", kind, body_i, body_j)
+    ri, rj = vector(s_i, size, "distance: s_i"), vector(s_j, size, "distance: s_j")
+    L = scalar(length, "distance: length")
+    return geometric_joint(label("distance", body_i, body_j), (body_i, body_j), rows,
+                           (ri, rj, L), ("length",), kind, ((body_i, ri), (body_j, rj)))
+
+
 def _stack(values):
     """Stack arrays along a new first axis: in NumPy where all are NumPy constants (one
     constant in the program), else in JAX."""

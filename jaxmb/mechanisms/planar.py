@@ -40,6 +40,8 @@ from ._assembly import (
     applied_function,
     body_torque,
     check_bodies,
+    distance_joint,
+    distance_rows,
     driver_function,
     driver_value,
     geometric_joint,
@@ -91,6 +93,12 @@ def _normal_local(u):
     return jnp.stack([-u[1], u[0]])
 
 
+def _pair(builder, body_i, body_j, s_i, s_j):
+    """Check two bodies for a joint and resolve its two body-fixed points."""
+    check_bodies(builder, "planar", body_i, body_j)
+    return vector(s_i, 2, f"{builder}: s_i"), vector(s_j, 2, f"{builder}: s_j")
+
+
 def _moving(builder, body):
     check_bodies(builder, "planar", body)
     if body.is_ground:
@@ -120,8 +128,7 @@ def revolute(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0)) -> Joint:
     ``P_i - P_j`` (2 rows). For a pin to the ground, pass ``mech.ground`` with ``s`` the
     global position of the pin.
     """
-    check_bodies("revolute", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "revolute: s_i"), vector(s_j, 2, "revolute: s_j")
+    ri, rj = _pair("revolute", body_i, body_j, s_i, s_j)
     return geometric_joint(label("revolute", body_i, body_j), (body_i, body_j), _revolute_rows,
                            (ri, rj), ("x", "y"), "planar", ((body_i, ri), (body_j, rj)))
 
@@ -139,8 +146,7 @@ def translational(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0
     ``axis_i``; ``n_i`` its unit normal) and ``theta_j - theta_i - angle`` (no relative
     rotation; ``angle`` is the fixed relative angle, default 0).
     """
-    check_bodies("translational", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "translational: s_i"), vector(s_j, 2, "translational: s_j")
+    ri, rj = _pair("translational", body_i, body_j, s_i, s_j)
     u = unit_vector(axis_i, 2, "translational: axis_i")
     a0 = scalar(angle, "translational: angle")
     return geometric_joint(label("translational", body_i, body_j), (body_i, body_j),
@@ -161,24 +167,16 @@ def distance(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), length=1.0) -> Join
     One row; the squared form is smooth everywhere, but its gradient vanishes where the two
     points coincide, so it suits lengths well above zero.
     """
-    check_bodies("distance", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "distance: s_i"), vector(s_j, 2, "distance: s_j")
-    L = scalar(length, "distance: length")
-    return geometric_joint(label("distance", body_i, body_j), (body_i, body_j), _distance_rows,
-                           (ri, rj, L), ("length",), "planar", ((body_i, ri), (body_j, rj)))
+    return distance_joint("planar", _distance_rows, 2, body_i, body_j, s_i, s_j, length)
 
 
-def _distance_rows(coords, geo, dtype):
-    (qi, qj), (si, sj, ell) = coords, geo
-    d = point(qj, sj) - point(qi, si)
-    return jnp.stack([d @ d - ell * ell])
+_distance_rows = distance_rows(point)
 
 
 def point_on_line(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1.0, 0.0)) -> Joint:
     """Point ``s_j`` of body j stays on the line of body i through ``s_i`` along ``axis_i``:
     ``n_i . (P_j - P_i)`` (one row; body j may rotate freely, unlike :func:`translational`)."""
-    check_bodies("point_on_line", "planar", body_i, body_j)
-    ri, rj = vector(s_i, 2, "point_on_line: s_i"), vector(s_j, 2, "point_on_line: s_j")
+    ri, rj = _pair("point_on_line", body_i, body_j, s_i, s_j)
     u = unit_vector(axis_i, 2, "point_on_line: axis_i")
     return geometric_joint(label("point_on_line", body_i, body_j), (body_i, body_j),
                            _point_on_line_rows, (ri, rj, u), ("normal",), "planar",
@@ -233,9 +231,7 @@ def coordinate_driver(body, coordinate, f) -> Joint:
 
 def distance_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), f=1.0) -> Joint:
     """Distance driver (a linear actuator between two pins): ``|P_j - P_i|^2 - f(t)^2``."""
-    check_bodies("distance_driver", "planar", body_i, body_j)
-    ri = vector(s_i, 2, "distance_driver: s_i")
-    rj = vector(s_j, 2, "distance_driver: s_j")
+    ri, rj = _pair("distance_driver", body_i, body_j, s_i, s_j)
     g = driver_function(f, "distance_driver")
 
     def fn(coords, t, params, dtype):
@@ -252,9 +248,7 @@ def translation_driver(body_i, body_j, s_i=(0.0, 0.0), s_j=(0.0, 0.0), axis_i=(1
                        f=0.0) -> Joint:
     """Translation driver along a slide: ``u_i . (P_j - P_i) - f(t)``, with ``u_i`` the unit
     axis ``axis_i`` of body i (drives the stroke of a :func:`translational` joint)."""
-    check_bodies("translation_driver", "planar", body_i, body_j)
-    ri = vector(s_i, 2, "translation_driver: s_i")
-    rj = vector(s_j, 2, "translation_driver: s_j")
+    ri, rj = _pair("translation_driver", body_i, body_j, s_i, s_j)
     u = unit_vector(axis_i, 2, "translation_driver: axis_i")
     g = driver_function(f, "translation_driver")
 

@@ -48,12 +48,13 @@ from ._assembly import (
     as_frame,
     body_torque,
     check_bodies,
+    distance_joint,
+    distance_rows,
     driver_function,
     driver_value,
     geometric_joint,
     label,
     point_force,
-    scalar,
     unit_vector,
     vector,
 )
@@ -274,16 +275,10 @@ def _translational_rows(coords, geo, dtype):
 def distance(body_i, body_j, s_i=(0.0, 0.0, 0.0), s_j=(0.0, 0.0, 0.0), length=1.0) -> Joint:
     """Distance constraint (a massless rod with ball joints at both ends):
     ``|P_j - P_i|^2 - length^2`` (one row)."""
-    ri, rj = _pair("distance", body_i, body_j, s_i, s_j)
-    L = scalar(length, "distance: length")
-    return geometric_joint(label("distance", body_i, body_j), (body_i, body_j), _distance_rows,
-                           (ri, rj, L), ("length",), "spatial", ((body_i, ri), (body_j, rj)))
+    return distance_joint("spatial", _distance_rows, 3, body_i, body_j, s_i, s_j, length)
 
 
-def _distance_rows(coords, geo, dtype):
-    (qi, qj), (si, sj, ell) = coords, geo
-    d = point(qj, sj) - point(qi, si)
-    return jnp.stack([_dot(d, d) - ell * ell])
+_distance_rows = distance_rows(point)
 
 
 def ground(body, r=(0.0, 0.0, 0.0), p=(1.0, 0.0, 0.0, 0.0)) -> Joint:
