@@ -28,6 +28,7 @@ import pathlib
 import threading
 
 import jax
+import jax.extend.core as jcore
 import numpy as np
 
 from . import _speed
@@ -60,16 +61,36 @@ def _source_digest() -> str:
 
 
 def jaxpr_digest(closed) -> str | None:
-    """A digest of a ClosedJaxpr's text and of its constants' values, or None where a constant
-    is a tracer (a function closing over a value of a user's trace)."""
+    """A digest of a ClosedJaxpr's text and of the values of its constants and of those of
+    every nested jaxpr (a jit inside keeps its own, which the text names only), or None where
+    it cannot stand for the function: a constant is a tracer (a function closing over a
+    value of a user's trace), or a custom derivative rule is inside (the text names the rule,
+    not what it computes)."""
     h = hashlib.sha256(str(closed.jaxpr).encode())
-    for c in closed.consts:
+    return h.hexdigest() if _digest_into(h, closed.jaxpr, closed.consts) else None
+
+
+def _digest_into(h, jaxpr, consts) -> bool:
+    for c in consts:
         if isinstance(c, jax.core.Tracer):
-            return None
+            return False
         a = np.asarray(c)
         h.update(f"{a.dtype.str}{a.shape}".encode())
         h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name.startswith("custom_"):
+            return False
+        for value in eqn.params.values():
+            for v in value if isinstance(value, tuple | list) else (value,):
+                if isinstance(v, jcore.ClosedJaxpr):
+                    ok = _digest_into(h, v.jaxpr, v.consts)
+                elif isinstance(v, jcore.Jaxpr):
+                    ok = _digest_into(h, v, ())
+                else:
+                    continue
+                if not ok:
+                    return False
+    return True
 
 
 @functools.cache
@@ -129,7 +150,8 @@ def exported_call(name, fun, static, named, options, key_fn):
     text = repr((name, described, str(tree), avals, sorted(options.items()), _source_digest(),
                  jax.__version__, _jaxlib_version(),
                  jax.default_backend(), jax.device_count(), bool(jax.config.jax_enable_x64),
-                 os.environ.get("XLA_FLAGS", "")))
+                 str(jax.config.jax_default_matmul_precision),
+                 str(jax.config.jax_numpy_dtype_promotion), os.environ.get("XLA_FLAGS", "")))
     key = hashlib.sha256(text.encode()).hexdigest()
     with _LOCK:
         call = _LOADED.get(key)

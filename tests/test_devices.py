@@ -233,10 +233,14 @@ if sys.argv[2] == "second":  # the program must come from disk: tracing it would
 
 
 def point_on_a_rod(length):
-    # the length only as a closed-over array: the programs of two lengths print the same
+    # the length only as an array closed over by a jit inside C (a constant of the nested
+    # jaxpr, which the printed program names only): the programs of two lengths print the same
     rod = np.array([length])
+    @jax.jit
+    def squared(q):
+        return q @ q - jnp.sum(jnp.asarray(rod) ** 2)
     def C(q, t):
-        return jnp.stack([q @ q - jnp.sum(jnp.asarray(rod) ** 2)])
+        return jnp.stack([squared(q)])
     return jaxmb.Dynamics(C, lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
 
 
@@ -305,11 +309,26 @@ def test_replay_gives_the_same_simulation(monkeypatch):
     """C's jaxpr replayed (a nested jit and a custom derivative rule in it) against C itself
     while the simulation is traced: the same steps, statuses and q; the programs of the two
     settings are kept apart (the device is part of the kernel's static arguments)."""
-    dyn = jaxmb.Dynamics(lambda q, t: jnp.stack([_radius2(q) - 1.0]),
-                         lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
+    calls = []
+
+    def C(q, t):
+        calls.append(1)
+        return jnp.stack([_radius2(q) - 1.0])
+
+    dyn = jaxmb.Dynamics(C, lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
     times = np.linspace(0.0, 1.0, 11)
-    on, off = _both(monkeypatch, "replay", lambda: jaxmb.simulate(
-        dyn, np.array([1.0, 0.0]), np.zeros(2), times, rtol=1e-9, atol=1e-9))
+    counts = []
+
+    def run():
+        calls.clear()
+        out = jaxmb.simulate(dyn, np.array([1.0, 0.0]), np.zeros(2), times, rtol=1e-9,
+                             atol=1e-9)
+        counts.append(len(calls))
+        return out
+
+    on, off = _both(monkeypatch, "replay", run)
+    # replayed, C itself runs for its program alone (once per shape); else at every evaluation
+    assert counts[0] < counts[1] / 3, counts
     np.testing.assert_array_equal(np.asarray(on.status), np.asarray(off.status))
     assert (int(on.steps), int(on.rejected)) == (int(off.steps), int(off.rejected))
     np.testing.assert_allclose(np.asarray(on.q), np.asarray(off.q), rtol=0, atol=1e-12)

@@ -293,7 +293,8 @@ class Joint(NamedTuple):
       n_eq: number of equations.
       fn: ``fn(coords, t, params, dtype)`` returning the residuals, shape ``(n_eq,)``;
         ``coords`` holds, for each body in ``bodies``, its coordinate vector (planar) or its
-        :class:`Frame` (spatial: coordinates and rotation matrix).
+        :class:`Frame` (spatial: coordinates and rotation matrix); the ground's are NumPy
+        constants (use ``jnp`` functions on them, not ``.at``).
       equation_names: a short name per equation (``"x"``, ``"y"``, ``"driver"``...).
       kind: ``"planar"`` or ``"spatial"``: the kind of bodies it needs.
       points: the body-fixed points the joint connects, as ``(body, resolve)`` pairs with
@@ -320,7 +321,9 @@ def geometric_joint(name, bodies, rows, geometry, equation_names, kind, points=(
     """A :class:`Joint` whose equations ``rows(coords, geo, dtype)`` depend on the bodies'
     coordinates and on the geometry ``geo = tuple(r(params, dtype) for r in geometry)`` alone
     (not on time): joints made with the same ``rows`` are evaluated as one vectorised block.
-    ``rows`` must be one function shared by those joints (defined once, not per joint)."""
+    ``rows`` must be one function shared by those joints (defined once, not per joint), and
+    traceable in ``geo`` and ``coords``: in a block of several joints it sees them batched
+    (tracers), alone NumPy arrays (constant geometry) or JAX arrays."""
     geometry = tuple(geometry)
 
     def fn(coords, t, params, dtype):
@@ -459,8 +462,8 @@ class _States:
     vectorised block of joints). Index nb is the ground, whose pose stays a constant (so the
     sparsity pattern of C_q sees the zeros it makes)."""
 
-    def __init__(self, mech, q):
-        nb, size = len(mech._bodies), mech.body_size
+    def __init__(self, mech, nb, q):
+        size = mech.body_size
         self.ground = nb
         self.q = jnp.reshape(q, (nb, size))
         self.spatial = mech.kind == "spatial"
@@ -746,7 +749,7 @@ class Mechanism:
                 raise ValueError(f"q must have shape ({n},) for this mechanism ({len(bodies)} "
                                  f"bodies), got shape {q.shape}")
             dtype = q.dtype
-            states = _States(self, q)
+            states = _States(self, len(bodies), q)
             rows = [None] * len(joints)
             for members in blocks.values():
                 if len(members) == 1:

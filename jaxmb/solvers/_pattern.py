@@ -229,8 +229,6 @@ def _numpy_fold(eqn, vals):
     dtype = np.dtype(out.dtype)
     x = [np.asarray(v) for v in vals]
     if name in _EXACT_BINARY and len(x) == 2:
-        if dtype.kind in "iu" and name == "div":
-            return None
         if name in ("and", "or") and dtype.kind != "b":
             return None
         r = _EXACT_BINARY[name](x[0], x[1])
@@ -290,7 +288,9 @@ def _jaxpr_deps(jaxpr, consts, in_vals, in_deps, n):
         if (all(v is not None for v in vals) and not _has_subjaxprs(eqn.params)
                 and not eqn.effects):
             # constant folding: only constants go in, so nothing depends on q
-            out_vals = _numpy_fold(eqn, vals) or bind(eqn, vals)
+            with np.errstate(all="ignore"):  # XLA gives inf and NaN without a word
+                folded = _numpy_fold(eqn, vals)
+            out_vals = folded or bind(eqn, vals)
             out_deps = [_zeros(v.aval, n) for v in eqn.outvars]
         else:
             out_deps = _eqn_deps(eqn, vals, deps, n)

@@ -115,12 +115,15 @@ def saddle_solve(M, J, f, g, unrolled: bool = True):
     {J v = 0} or J has dependent rows (or M is far from semidefinite, so that the augmented M
     is not positive definite); then x = lam = 0. ``unrolled=False``, or n + m above
     SADDLE_MAX: LAPACK's LU of the whole saddle matrix instead (one library call; faster to
-    compile, where the unrolled range-space solve is faster on many lanes at once)."""
+    compile, where the unrolled range-space solve is faster on many lanes at once), which
+    tests M's semidefiniteness only by its diagonal (a negative entry: singular)."""
     n, m = M.shape[0], J.shape[0]
     if n + m > SADDLE_MAX or not unrolled:
         K = jnp.block([[M, J.T], [J, jnp.zeros((m, m), M.dtype)]])
         z, singular = lu_solve(K, jnp.concatenate([f, g]))
-        return z[:n], z[n:], singular
+        singular = singular | jnp.any(jnp.diagonal(M) < 0)
+        zero = jnp.zeros((), M.dtype)
+        return jnp.where(singular, zero, z[:n]), jnp.where(singular, zero, z[n:]), singular
     if not m:
         x, singular = spd_solve(M, f)
         return x, jnp.zeros((0,), M.dtype), singular
