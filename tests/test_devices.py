@@ -224,12 +224,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 import jaxmb
-import jaxmb.dynamics
 jaxmb.enable_compilation_cache(sys.argv[1])
-if sys.argv[2] == "second":  # the program must come from disk: tracing it would fail here
-    def untraceable(*args, **kwargs):
-        raise AssertionError("the simulation was traced again")
-    jaxmb.dynamics._run = untraceable
+mass_calls = []
 
 
 def point_on_a_rod(length):
@@ -241,16 +237,18 @@ def point_on_a_rod(length):
         return q @ q - jnp.sum(jnp.asarray(rod) ** 2)
     def C(q, t):
         return jnp.stack([squared(q)])
-    return jaxmb.Dynamics(C, lambda q: jnp.eye(2), lambda q, q_dot, t: jnp.array([0.0, -9.81]))
+    def M(q):
+        mass_calls.append(1)
+        return jnp.eye(2)
+    return jaxmb.Dynamics(C, M, lambda q, q_dot, t: jnp.array([0.0, -9.81]))
 
 
 m = jaxmb.models.pendulum()
 times = np.linspace(0.0, 1.0, 11)
 out = {}
 runs = [("pendulum", m.dynamics, m.q0, m.q_dot0, m.params)]
-if sys.argv[2] != "second":
-    runs += [(f"rod{L}", point_on_a_rod(L), np.array([L, 0.0]), np.zeros(2), None)
-             for L in (1.0, 2.0)]
+runs += [(f"rod{L}", point_on_a_rod(L), np.array([L, 0.0]), np.zeros(2), None)
+         for L in (1.0, 2.0)]
 # the first process runs each model with the device off, then on (which exports it)
 for disable in (("export", "") if sys.argv[2] == "first" else ("",)):
     os.environ["JAXMB_DISABLE"] = disable
@@ -258,6 +256,7 @@ for disable in (("export", "") if sys.argv[2] == "first" else ("",)):
         s = jaxmb.simulate(dyn, q0, q_dot0, times, params, rtol=1e-9, atol=1e-9)
         out[name + disable] = [np.asarray(s.q).tolist(), int(s.steps), int(s.rejected),
                                np.asarray(s.status).tolist()]
+out["mass_calls"] = len(mass_calls)
 kept = os.path.join(sys.argv[1], "jaxmb-export")
 out["files"] = sorted(os.listdir(kept)) if os.path.isdir(kept) else []
 print(json.dumps(out))
@@ -274,15 +273,17 @@ def _export_run(directory, what):
 
 def test_export_device_starts_a_new_process_from_disk_with_the_same_results(tmp_path):
     """With the compilation cache on, a simulation's program is exported to disk: a second
-    process runs it without tracing it again (its tracing is made to fail there), with the
-    same steps, statuses and q as with the device off. Two functions that differ only in a
-    closed-over constant get programs of their own."""
+    process runs it without tracing it again (the rods' mass matrix function runs only for
+    the key's trace of it, once a rod, where a trace of the simulation runs it more), with
+    the same steps, statuses and q as with the device off. Two functions that differ only in
+    a constant closed over by a jit inside them get programs of their own."""
     first = _export_run(tmp_path, "first")
     second = _export_run(tmp_path, "second")
     assert len(first["files"]) == 3 and second["files"] == first["files"]
+    assert second["mass_calls"] == 2 and first["mass_calls"] > 6, (first["mass_calls"],
+                                                                   second["mass_calls"])
     for name in ("pendulum", "rod1.0", "rod2.0"):
-        runs = [first[name + "export"], first[name]] + ([second[name]] if name == "pendulum"
-                                                        else [])
+        runs = [first[name + "export"], first[name], second[name]]
         for r in runs[1:]:
             assert r[1:] == runs[0][1:], name
             np.testing.assert_allclose(np.asarray(r[0]), np.asarray(runs[0][0]), rtol=0,

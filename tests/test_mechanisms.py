@@ -429,8 +429,7 @@ def test_structural_errors():
 
 def _joint_by_joint(mech, q, t, params):
     """C of a mechanism evaluated one joint at a time from each joint's own fn (no blocks)."""
-    from jaxmb.mechanisms._assembly import as_frame
-
+    as_frame = spatial.as_frame
     q = jnp.asarray(q)
     rows = []
     for j in mech.joints:
