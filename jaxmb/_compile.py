@@ -30,8 +30,8 @@ import numpy as np
 from . import _speed
 from ._validation import is_traced, staging
 
-__all__ = ["abstract_key", "clear_caches", "compile_options", "default_cache_directory",
-           "enable_compilation_cache", "kernel", "per_function"]
+__all__ = ["abstract_key", "abstract_values", "clear_caches", "compile_options",
+           "default_cache_directory", "enable_compilation_cache", "kernel", "per_function"]
 
 logger = logging.getLogger("jaxmb")
 
@@ -93,19 +93,18 @@ class _Kernel:
     def __call__(self, *args, **kwargs):
         traced = is_traced(args, kwargs)
         options = {} if traced else compile_options(self._options)
-        if self._export is not None and not traced:
-            out = self._exported(args, kwargs, options)
-            if out is not None:
-                return out
-        if not options:
+        exported = (self._exported(args, kwargs, options)
+                    if self._export is not None and not traced else None)
+        if exported is None and not options:
             return self._plain(*args, **kwargs)
-        key = tuple(sorted(options.items()))
-        jitted = self._with_options.get(key)
-        if jitted is None:
-            jitted = self._with_options[key] = jax.jit(
-                self._fun, static_argnames=self._static, compiler_options=options)
+        if exported is None:
+            key = tuple(sorted(options.items()))
+            jitted = self._with_options.get(key)
+            if jitted is None:
+                jitted = self._with_options[key] = jax.jit(
+                    self._fun, static_argnames=self._static, compiler_options=options)
         try:
-            return jitted(*args, **kwargs)
+            return exported() if exported is not None else jitted(*args, **kwargs)
         except ValueError:
             # JAX refuses compiler options on a jit nested in a user's trace (concrete
             # arguments under a user's jit), where the plain jit inlines; checked only here,
@@ -117,7 +116,8 @@ class _Kernel:
             return self._plain(*args, **kwargs)
 
     def _exported(self, args, kwargs, options):
-        """The call through :mod:`jaxmb._export`, or None where that does not apply."""
+        """The call through :mod:`jaxmb._export` (a callable of no arguments), or None where
+        that does not apply."""
         from ._export import exported_call
 
         named = self._signature.bind(*args, **kwargs).arguments
@@ -259,6 +259,12 @@ def _leaf_aval(x):
         return tuple(x.shape), np.dtype(x.dtype).str, bool(getattr(x, "weak_type", False))
     aval = jax.typeof(x) if hasattr(jax, "typeof") else jax.core.get_aval(x)
     return tuple(aval.shape), np.dtype(aval.dtype).str, bool(getattr(aval, "weak_type", False))
+
+
+def abstract_values(tree, avals):
+    """The pytree of ShapeDtypeStructs that :func:`abstract_key` describes."""
+    return jax.tree_util.tree_unflatten(
+        tree, [jax.ShapeDtypeStruct(shape, dtype, weak_type=weak) for shape, dtype, weak in avals])
 
 
 def abstract_key(tree):

@@ -12,15 +12,15 @@ and compiles the same module, which JAX's cache then finds.
 ``key_fn(static, args)`` describes everything the program depends on beyond jaxmb's own code
 (the traced programs of the user's functions, with their constants, and the static options),
 or returns None where it cannot (the program is then traced as usual). The key adds jaxmb's
-source, the jax and jaxlib versions, the backend, float64 mode, the compiler options and
-``XLA_FLAGS``. Anything that fails here is logged and the call goes the usual way.
+source, which jax and jaxlib are installed (their files' paths, sizes and times), the backend,
+float64 mode, the compiler options and ``XLA_FLAGS``. Anything that fails here is logged and
+the call goes the usual way.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.metadata
 import importlib.util
 import logging
 import os
@@ -32,7 +32,7 @@ import jax.extend.core as jcore
 import numpy as np
 
 from . import _speed
-from ._validation import staging
+from ._compile import abstract_key
 
 __all__ = ["exported_call", "forget_loaded", "jaxpr_digest"]
 
@@ -105,11 +105,17 @@ def _can_serialize() -> bool:
 
 
 @functools.cache
-def _jaxlib_version() -> str:
-    try:
-        return importlib.metadata.version("jaxlib")
-    except importlib.metadata.PackageNotFoundError:
-        return ""
+def _installed_jax() -> tuple:
+    """Which jax and jaxlib this process runs: their package files' paths, sizes and
+    modification times (another install, of any release, is another file)."""
+    import jaxlib
+
+    out = []
+    for module in (jax, jaxlib):
+        path = pathlib.Path(module.__file__)
+        st = path.stat()
+        out.append((str(path), st.st_size, st.st_mtime_ns))
+    return tuple(out)
 
 
 @functools.cache
@@ -127,9 +133,10 @@ def _directory() -> str | None:
 
 
 def exported_call(name, fun, static, named, options, key_fn):
-    """``fun(*named.values())`` (``fun`` closing over the ``static`` arguments) through its
-    exported program (see the module docstring), or None where the device does not apply
-    (off, no compilation cache, no key)."""
+    """A callable running ``fun(*named.values())`` (``fun`` closing over the ``static``
+    arguments) through its exported program (see the module docstring), or None where the
+    device does not apply (off, no compilation cache, no key, a program that does not
+    export)."""
     if not _speed.enabled("export"):
         return None
     directory = _directory()
@@ -144,13 +151,9 @@ def exported_call(name, fun, static, named, options, key_fn):
     if described is None:
         return None
     args = tuple(named.values())
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    avals = [(np.shape(x), str(jax.numpy.result_type(x)), bool(getattr(x, "weak_type", False))
-              or isinstance(x, (int, float))) for x in leaves]
-    text = repr((name, described, str(tree), avals, sorted(options.items()), _source_digest(),
-                 jax.__version__, _jaxlib_version(),
-                 jax.default_backend(), jax.device_count(), bool(jax.config.jax_enable_x64),
-                 str(jax.config.jax_default_matmul_precision),
+    text = repr((name, described, abstract_key(args), sorted(options.items()),
+                 _source_digest(), _installed_jax(), jax.default_backend(), jax.device_count(),
+                 bool(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision),
                  str(jax.config.jax_numpy_dtype_promotion), os.environ.get("XLA_FLAGS", "")))
     key = hashlib.sha256(text.encode()).hexdigest()
     with _LOCK:
@@ -161,14 +164,7 @@ def exported_call(name, fun, static, named, options, key_fn):
             return None
         with _LOCK:
             _LOADED[key] = call
-    try:
-        return call(*args)
-    except ValueError:
-        # JAX refuses compiler options on a jit nested in a user's trace (concrete arguments
-        # under a user's jit): the usual path handles that case
-        if not staging():
-            raise
-        return None
+    return functools.partial(call, *args)
 
 
 def _load_or_export(name, key, directory, fun, args, options):

@@ -218,8 +218,7 @@ class Constraints:
     def _call(self, q, t, params):
         """fn(q, t[, params]) as a 1-D floating array, with structural checks (trace time);
         within :func:`replaying`, under a trace, the jaxpr of fn at these shapes replayed."""
-        if getattr(_REPLAY, "depth", 0) and not getattr(_REPLAY, "tracing", False) and \
-                is_traced(q, t, params):
+        if getattr(_REPLAY, "depth", 0) and is_traced(q, t, params):
             out = self._replayed(q, t, params)
             if out is not None:
                 return out
@@ -230,13 +229,9 @@ class Constraints:
         evaluated on them: binding its primitives costs a trace far less than running fn
         (jnp's wrappers, indexing), and a simulation traces C some twenty times under jvp
         and vmap. None where the jaxpr closes over a tracer of another trace."""
-        from . import solvers  # (solvers imports this module)
+        from . import solvers  # (solvers imports this module; its program runs _direct)
 
-        _REPLAY.tracing = True
-        try:
-            closed = solvers.program(self, q, t, params)
-        finally:
-            _REPLAY.tracing = False
+        closed = solvers.program(self, q, t, params)
         if any(isinstance(c, jax.core.Tracer) for c in closed.consts):
             return None
         return jcore.jaxpr_as_fun(closed)(*jax.tree_util.tree_leaves((q, t, params)))[0]
@@ -601,7 +596,7 @@ class DegreesOfFreedom(NamedTuple):
                 f"{int(self.redundant)} redundant equation(s).")
 
 
-_REPLAY = threading.local()  # depth: within replaying(); tracing: inside solvers.program
+_REPLAY = threading.local()  # depth: how many replaying() this thread is within
 
 
 @contextlib.contextmanager

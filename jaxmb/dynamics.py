@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _speed, solvers
-from ._compile import TRAJECTORY_OPTIONS, kernel
+from ._compile import TRAJECTORY_OPTIONS, abstract_key, abstract_values, kernel, per_function
 from ._export import jaxpr_digest
 from ._integrate import Dopri5, GeneralizedAlpha, System, integrate, method_of
 from ._status import DynamicsStatus
@@ -757,22 +757,26 @@ def _export_key(static, named):
     """What a simulation's program depends on beyond jaxmb (see :mod:`jaxmb._export`): the
     traced programs of C, M and Q at the run's shapes, with their constants, and the mode."""
     dyn, mode = static["dyn"], static["mode"]
-    cons = dyn.constraints
-    q0, params = named["q0"], named["params"]
+    digests = _program_digests(dyn, *abstract_key((named["q0"], named["params"])))
+    return None if digests is None else (digests, repr(mode), dyn.constraints.jacobian)
 
-    def struct(x):
-        return jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x),
-                                    weak_type=bool(getattr(x, "weak_type", False)))
 
-    q, p = struct(q0), jax.tree_util.tree_map(struct, params)
+def _dynamics_identity(dyn):
+    # kept by C's function; the mass matrix and force functions tell dynamics sharing it apart
+    return dyn.constraints.fn, (dyn.constraints.jacobian, dyn.mass_matrix, dyn.forces)
+
+
+@per_function(_dynamics_identity)
+def _program_digests(dyn, tree, avals):
+    """The digests of the programs of C, M and Q at these shapes (traced once per function
+    and shapes, not at every call), or None where one cannot stand for its function."""
+    q, params = abstract_values(tree, avals)
     t = jax.ShapeDtypeStruct((), q.dtype)
-    programs = (solvers.program(cons, q, t, p),
-                jax.make_jaxpr(lambda q_, p_: dyn.M(q_, p_))(q, p),
-                jax.make_jaxpr(lambda q_, v_, t_, p_: dyn.Q(q_, v_, t_, p_))(q, q, t, p))
-    digests = [jaxpr_digest(j) for j in programs]
-    if None in digests:
-        return None
-    return digests, repr(mode), cons.jacobian
+    programs = (solvers.program(dyn.constraints, q, t, params),
+                jax.make_jaxpr(lambda q_, p_: dyn.M(q_, p_))(q, params),
+                jax.make_jaxpr(lambda q_, v_, t_, p_: dyn.Q(q_, v_, t_, p_))(q, q, t, params))
+    digests = tuple(jaxpr_digest(j) for j in programs)
+    return None if None in digests else digests
 
 
 @kernel(static_argnames=("dyn", "mode"), options=TRAJECTORY_OPTIONS, export=_export_key)

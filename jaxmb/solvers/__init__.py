@@ -32,7 +32,7 @@ import functools
 import jax
 import numpy as np
 
-from .._compile import abstract_key, per_function
+from .._compile import abstract_key, abstract_values, per_function
 from ..constraints import Constraints
 from ._band import MIN_N as BAND_MIN_N
 from ._band import Banded
@@ -113,9 +113,7 @@ def program(cons: Constraints, q, t, params):
 @per_function(_identity)
 def _program(cons, tree, avals):
     """The jaxpr of C at these shapes and dtypes: one trace gives m and the pattern."""
-    q, t, params = jax.tree_util.tree_unflatten(
-        tree, [jax.ShapeDtypeStruct(shape, dtype, weak_type=weak)
-               for shape, dtype, weak in avals])
+    q, t, params = abstract_values(tree, avals)
     return jax.make_jaxpr(lambda q_, t_, p_: cons._direct(q_, t_, p_))(q, t, params)
 
 
